@@ -1,0 +1,1 @@
+"""calibration: everything that meets data (dataset loading, regressors, identification)."""

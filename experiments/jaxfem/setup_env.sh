@@ -1,0 +1,100 @@
+#!/usr/bin/env bash
+# Build the isolated benchmark-only environment for jax-fem in .jaxfem-venv.
+#
+# jax-fem is used only as a timing/accuracy comparison for fem_jax, so it lives
+# in its own venv and never touches the project's .venv.  The jax-fem wheel
+# declares no dependencies although it imports pyfiglet, basix, gmsh, meshio
+# and petsc4py at import time, so they are listed here explicitly.
+#
+# Idempotent: apt packages are installed only when missing, the venv is reused,
+# and pip skips what is already satisfied (the slow PETSc build, ~6+ min on 2
+# cores, happens only on the first run).
+#
+# Usage: bash experiments/jaxfem/setup_env.sh     (from anywhere)
+set -euo pipefail
+
+REPO_ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/../.." && pwd)"
+VENV="${JAXFEM_VENV:-$REPO_ROOT/.jaxfem-venv}"
+PYTHON="${PYTHON:-python3}"
+
+# Versions known to work together here; override through the environment.
+JAXFEM_VERSION="${JAXFEM_VERSION:-0.0.11}"
+JAX_SPEC="${JAX_SPEC:-jax==0.10.2}"
+PETSC4PY_SPEC="${PETSC4PY_SPEC:-petsc4py==3.26.1}"
+PETSC_SPEC="${PETSC_SPEC:-petsc==3.26.1}"
+
+log() { echo "[setup_env $(date +%H:%M:%S)] $*"; }
+start=$(date +%s)
+
+# --- system libraries -------------------------------------------------------
+# BLAS/LAPACK for the PETSc source build; the X/GL libraries are runtime deps
+# of the gmsh wheel's libgmsh.so (jax_fem.generate_mesh imports gmsh).
+APT_PKGS=(build-essential libblas-dev liblapack-dev
+          libglu1-mesa libxcursor1 libxft2 libxinerama1 libxrender1 libxext6)
+missing=()
+for p in "${APT_PKGS[@]}"; do
+  dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || missing+=("$p")
+done
+if ((${#missing[@]})); then
+  log "apt-get install: ${missing[*]}"
+  SUDO=""; [ "$(id -u)" -ne 0 ] && SUDO="sudo"
+  $SUDO apt-get update -qq
+  DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq "${missing[@]}"
+else
+  log "apt packages already present"
+fi
+
+# --- venv -------------------------------------------------------------------
+if [ ! -x "$VENV/bin/python" ]; then
+  log "creating venv $VENV"
+  "$PYTHON" -m venv "$VENV"
+fi
+PIP=("$VENV/bin/python" -m pip)
+"${PIP[@]}" install -q --upgrade pip setuptools wheel
+
+# --- pure-python / wheel deps ------------------------------------------------
+log "installing jax, scipy, basix, gmsh, meshio, pyfiglet"
+"${PIP[@]}" install -q "$JAX_SPEC" scipy numpy fenics-basix gmsh meshio pyfiglet
+
+# --- PETSc + petsc4py (source build) ----------------------------------------
+# jax_fem.solver does `from petsc4py import PETSc` unconditionally, even though
+# the benchmark uses the SciPy direct solver.  There is no binary wheel, so
+# PETSc is configured against the system reference BLAS/LAPACK, without
+# Fortran, and without MPI when no MPI compiler exists (MPIUNI is enough).
+if "$VENV/bin/python" -c "import petsc4py.PETSc" 2>/dev/null; then
+  log "petsc4py already importable"
+else
+  LIBDIR=$(dirname "$(find /usr/lib /usr/lib64 -name 'liblapack.so' 2>/dev/null | head -1)")
+  BLAS=$(find /usr/lib /usr/lib64 -name 'libblas.so' 2>/dev/null | head -1)
+  LAPACK="$LIBDIR/liblapack.so"
+  [ -f "$BLAS" ] && [ -f "$LAPACK" ] || { echo "BLAS/LAPACK not found" >&2; exit 1; }
+  opts="--with-blaslapack-lib=[$LAPACK,$BLAS] --with-fc=0"
+  command -v mpicc >/dev/null || opts="$opts --with-mpi=0"
+  export PETSC_CONFIGURE_OPTIONS="${PETSC_CONFIGURE_OPTIONS:-$opts}"
+  log "building $PETSC_SPEC + $PETSC4PY_SPEC from source (several minutes)"
+  log "PETSC_CONFIGURE_OPTIONS=$PETSC_CONFIGURE_OPTIONS"
+  # The petsc sdist is installed first (non-isolated build of petsc4py then
+  # finds it) so a failure points clearly at the PETSc configure step.
+  "${PIP[@]}" install -q cython "$PETSC_SPEC" -v 2>&1 | grep -E "^(=|\*|Error|error)|Configure|Compiling|Installing" || true
+  "$VENV/bin/python" -c "import petsc" || { echo "PETSc build failed" >&2; exit 1; }
+  "${PIP[@]}" install -q --no-build-isolation "$PETSC4PY_SPEC"
+fi
+
+# --- jax-fem itself -----------------------------------------------------------
+log "installing jax-fem==$JAXFEM_VERSION (no deps: its wheel declares none)"
+"${PIP[@]}" install -q --no-deps "jax-fem==$JAXFEM_VERSION"
+
+log "import check"
+"$VENV/bin/python" - <<'PY'
+import contextlib, io, importlib.metadata as md
+with contextlib.redirect_stdout(io.StringIO()):   # jax_fem prints a banner
+    import jax_fem.solver, jax_fem.problem, jax_fem.generate_mesh  # noqa: F401
+import jax
+for p in ("jax-fem", "jax", "jaxlib", "scipy", "numpy", "fenics-basix",
+          "gmsh", "meshio", "petsc4py", "petsc"):
+    try:
+        print(f"  {p}=={md.version(p)}")
+    except md.PackageNotFoundError:
+        print(f"  {p}: not installed")
+PY
+log "done in $(( $(date +%s) - start )) s; python: $VENV/bin/python"

@@ -1,0 +1,100 @@
+"""Hyperelastic strain-energy densities psi(F; E, nu) [J/m^3], written once per material.
+
+Each law is a pure function of the deformation gradient F (3, 3) and the Lame parameters;
+forces and tangent stiffnesses come from automatic differentiation of the total energy, so
+every law has an exact, symmetric tangent.
+
+- "linear": Hooke's law on the small strain sym(F) - I (SOFA TetrahedronFEMForceField, method
+  "small"). Not frame-indifferent: large rotations produce spurious strain.
+- "corotational": Hooke's law on the stretch S = R^T F, R the polar rotation of F (SOFA's
+  method "large" uses one rotation per element from a QR of its edges; here R is taken per
+  quadrature point by polar decomposition, which is smooth at F = I where an SVD is not).
+- "neo_hookean": compressible Neo-Hookean, mu/2 (I1 - 3) - mu ln J + lam/2 (ln J)^2.
+All three agree to first order at F = I (same small-strain modulus E, Poisson ratio nu).
+"""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+MATERIALS = ("linear", "corotational", "neo_hookean")
+
+
+def lame(E, nu):
+    """Lame parameters (mu, lam) [Pa] from Young's modulus E [Pa] and Poisson ratio nu."""
+    mu = E / (2.0 * (1.0 + nu))
+    lam = E * nu / ((1.0 + nu) * (1.0 - 2.0 * nu))
+    return mu, lam
+
+
+def _inv3(X):
+    """Closed-form 3x3 inverse (adjugate / det): much cheaper under nested autodiff than LU."""
+    a, b = X[(1, 2, 0), :], X[(2, 0, 1), :]
+    cof = jnp.cross(a, b)  # row i: cofactors of row i, i.e. columns of adj(X)^T
+    det = jnp.dot(X[0], cof[0])
+    return cof.T / det
+
+
+def polar_rotation(F, iterations: int = 7):
+    """Rotation factor R of F = R S by Higham's scaled Newton iteration X <- (g X + X^-T / g)/2.
+
+    Converges quadratically for any nonsingular F; a fixed, unrolled iteration count keeps it
+    jittable and differentiable (the derivative of the converged iteration is that of the
+    polar factor). Seven steps reach machine precision for stretches up to about 3.
+    """
+    X = F
+    for _ in range(iterations):
+        Xinv_T = _inv3(X).T
+        # Frobenius-norm scaling speeds the early iterations for large stretches
+        g = jnp.sqrt(jnp.sqrt(jnp.sum(Xinv_T * Xinv_T) / jnp.sum(X * X)))
+        X = 0.5 * (g * X + Xinv_T / g)
+    return X
+
+
+def _hooke(eps, mu, lam):
+    tr = jnp.trace(eps)
+    return mu * jnp.sum(eps * eps) + 0.5 * lam * tr * tr
+
+
+def energy_density(material: str, F, E, nu):
+    """Strain energy per reference volume [J/m^3] of F (3, 3) for the named material."""
+    mu, lam = lame(E, nu)
+    I = jnp.eye(3)
+    if material == "linear":
+        H = F - I
+        return _hooke(0.5 * (H + H.T), mu, lam)
+    if material == "corotational":
+        S = polar_rotation(F).T @ F
+        return _hooke(0.5 * (S + S.T) - I, mu, lam)
+    if material == "neo_hookean":
+        J = jnp.linalg.det(F)
+        logJ = jnp.log(J)  # NaN for inverted elements: Newton's line search rejects such steps
+        return 0.5 * mu * (jnp.sum(F * F) - 3.0) - mu * logJ + 0.5 * lam * logJ * logJ
+    raise ValueError(f"unknown material {material!r}; choose one of {MATERIALS}")
+
+
+def first_piola(material: str, F, E, nu):
+    """First Piola-Kirchhoff stress P = d psi / dF (3, 3) [Pa], in closed form.
+
+    Closed forms keep residual and tangent cheap (the corotational one avoids differentiating
+    the polar iteration in reverse mode; derivative terms through R vanish because the polar
+    factor maximises tr(R^T F)). Tests check each against autodiff of `energy_density`."""
+    mu, lam = lame(E, nu)
+    I = jnp.eye(3)
+    if material == "linear":
+        H = F - I
+        eps = 0.5 * (H + H.T)
+        return 2.0 * mu * eps + lam * jnp.trace(eps) * I
+    if material == "corotational":
+        R = polar_rotation(F)
+        trS = jnp.sum(R * F)
+        return 2.0 * mu * (F - R) + lam * (trS - 3.0) * R
+    if material == "neo_hookean":
+        Finv_T = _inv3(F).T
+        return mu * (F - Finv_T) + lam * jnp.log(jnp.linalg.det(F)) * Finv_T
+    raise ValueError(f"unknown material {material!r}; choose one of {MATERIALS}")
+
+
+def cauchy_stress(material: str, F, E, nu):
+    """Cauchy stress sigma = P F^T / J [Pa]."""
+    return first_piola(material, F, E, nu) @ F.T / jnp.linalg.det(F)

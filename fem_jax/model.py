@@ -1,0 +1,421 @@
+"""The quasi-static FEM model: parameters, total potential energy, residual, tangent, effectors.
+
+Equilibrium is the stationary point of the total potential energy of the free nodal
+displacements u (n_free,) [m]:
+
+    Pi(u) = s [ sum_e int psi(F) dV  -  p (V_chamber(u) - V0) ]   (body and chamber pressure)
+          + sum_b EA / (2 l0) (l_b - l0)^2                      (constraint-layer segments)
+          - sum_k f_k d_k . (w_k u)  -  rho g . (m u)            (pad forces, gravity)
+
+so the residual r = dPi/du and the tangent K = d^2Pi/du^2 come from automatic differentiation
+and K is symmetric (the follower pressure on a *closed* chamber is conservative: its load is
+p dV/dx, integrated with the faces' own shape functions). s is the global force/stiffness
+scale factor: it multiplies the body stiffness and the pressure together (as the paper's
+factor 1.5 did), so pressure-only shapes do not depend on it but the force needed for a given
+shape does.
+
+Pieces and their SOFA counterparts: TetrahedronFEMForceField (body), SurfacePressureActuator
+(chamber, H row = dV/dq), ForcePointActuator (pads; a dead load along a fixed world direction,
+spread over a small pad because a true point load on a continuum is singular), FixedConstraint
+(clamped nodes eliminated from u), the finger's constraint layer as a chain of stiff axial
+segments (a penalty form of SOFA's fixed-length cable; its length error is reported, not
+assumed), PositionEffector and orientation readouts over BarycentricMapping (embedded points).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .element import TRI_QUAD_POINTS, TRI_QUAD_WEIGHTS, element_geometry, tet_shape, tri_shape
+from .materials import MATERIALS, energy_density, first_piola
+from .mesh import Mesh, MeshError, boundary_faces, check_mesh, embed_points, face_centroids_normals
+
+
+class Params(NamedTuple):
+    """Differentiable parameters and loads (a pytree; every leaf may be traced).
+
+    E: Young's modulus [Pa]; nu: Poisson ratio [-]; scale: force/stiffness scale factor [-];
+    pressure: chamber pressure [Pa]; forces: (n_pads,) pad force magnitudes along each pad's
+    direction [N]; gravity: (3,) gravitational acceleration [m/s^2] (zero = off);
+    density: mass density [kg/m^3].
+    """
+
+    E: jax.Array
+    nu: jax.Array
+    scale: jax.Array
+    pressure: jax.Array
+    forces: jax.Array
+    gravity: jax.Array
+    density: jax.Array
+
+
+def make_params(model: "Model", E, nu=0.45, scale=1.0, pressure=0.0, forces=None,
+                gravity=(0.0, 0.0, 0.0), density=1100.0) -> Params:
+    """Params in float arrays; forces default to zeros (one per pad of the model)."""
+    n = len(model.static.pad_names)
+    forces = jnp.zeros(n) if forces is None else jnp.asarray(forces, dtype=float)
+    if forces.shape != (n,):
+        raise ValueError(f"forces must have shape ({n},) for pads {model.static.pad_names}, got {forces.shape}")
+    f = lambda v: jnp.asarray(v, dtype=float)
+    return Params(f(E), f(nu), f(scale), f(pressure), forces, f(gravity), f(density))
+
+
+@dataclass(frozen=True)
+class Pad:
+    """A contact pad: where a force is applied and along which fixed world direction.
+
+    centre (3,) [m] a point on the surface; normal (3,) outward normal of the surface it sits
+    on (selects the faces); radius [m]; direction (3,) unit force direction (default: -normal,
+    i.e. pushing into the body along the reference normal).
+    """
+
+    name: str
+    centre: tuple
+    normal: tuple
+    radius: float = 2e-3
+    direction: tuple | None = None
+
+
+@dataclass(frozen=True, eq=False)
+class ModelStatic:
+    """Host-side, hashable-by-identity data: what jit specialises on (one compile per mesh)."""
+
+    mesh: Mesh
+    material: str
+    n_free: int
+    indptr: np.ndarray
+    indices: np.ndarray
+    pad_names: tuple
+    effector_names: tuple
+    quality: dict = field(default_factory=dict)
+
+    @property
+    def nnz(self) -> int:
+        return len(self.indices)
+
+
+@jax.tree_util.register_dataclass
+@dataclass(frozen=True)
+class Model:
+    """A mesh turned into arrays for the energy (device arrays are pytree leaves; the
+    sparsity pattern and mesh live in `static`)."""
+
+    nodes: jax.Array          # (n_nodes, 3) reference positions [m]
+    cells: jax.Array          # (n_el, n_en)
+    dNdX: jax.Array           # (n_el, n_q, n_en, 3) [1/m]
+    qweights: jax.Array       # (n_el, n_q) [m^3]
+    free: jax.Array           # (n_free,) indices into the flat (3 n_nodes) dof vector
+    pad_weights: jax.Array    # (n_pads, n_nodes) share of each pad's force per node [-]
+    pad_dirs: jax.Array       # (n_pads, 3) unit directions
+    nodal_volume: jax.Array   # (n_nodes,) int N_a dV [m^3] (consistent body-force weights)
+    chamber: jax.Array        # (n_faces, 6) TRI6 faces, normals out of the cavity
+    chamber_v0: jax.Array     # () reference chamber volume [m^3]
+    bars: jax.Array           # (n_bars, 2) constraint-layer segments
+    bar_l0: jax.Array         # (n_bars,) rest lengths [m]
+    bar_EA: jax.Array         # () axial stiffness of the layer [N]
+    tet_map: jax.Array        # (n_el, (3 n_en)^2) position in CSC data (nnz = dropped)
+    face_map: jax.Array       # (n_faces, 18^2)
+    bar_map: jax.Array        # (n_bars, 6^2)
+    effectors: dict           # name -> (element (k,), N (k, n_en), dNdX (k, n_en, 3))
+    static: ModelStatic = field(metadata=dict(static=True))
+
+
+# ---------------------------------------------------------------- building
+
+
+def _pad_weights(mesh: Mesh, faces: np.ndarray, pad: Pad, subdiv: int = 12) -> np.ndarray:
+    """Nodal shares of a unit pad force: w_a = int phi N_a dA / int phi dA, phi a smooth bump
+    (1 - (d/r)^2)^2 of radius r around the centre, integrated on subdivided faces so the load
+    is independent of how the mesh cuts the pad."""
+    centre, normal = np.asarray(pad.centre, float), np.asarray(pad.normal, float)
+    normal = normal / np.linalg.norm(normal)
+    cen, nrm, area = face_centroids_normals(mesh.nodes, faces)
+    size = np.sqrt(2 * area)
+    near = (nrm @ normal > 0.99) & (np.linalg.norm(cen - centre, axis=1) < pad.radius + 2 * size)
+    if not near.any():
+        raise MeshError(f"mesh {mesh.name!r}: pad {pad.name!r} at {np.round(centre * 1e3, 3).tolist()} mm "
+                        f"touches no boundary face with normal {normal.tolist()}")
+    # sample points: centroids of a uniform subdivision of the reference triangle
+    i, j = np.meshgrid(np.arange(subdiv), np.arange(subdiv), indexing="ij")
+    up = (i + j) < subdiv
+    pts = [np.stack([(i[up] + 1 / 3), (j[up] + 1 / 3)], -1) / subdiv]
+    down = (i + j) < subdiv - 1
+    pts.append(np.stack([(i[down] + 2 / 3), (j[down] + 2 / 3)], -1) / subdiv)
+    uv = np.concatenate(pts)
+    L = np.stack([1 - uv.sum(1), uv[:, 0], uv[:, 1]], axis=1)
+    N, _ = tri_shape(L, faces.shape[1])
+    w = np.zeros(mesh.n_nodes)
+    for f in np.flatnonzero(near):
+        x = N @ mesh.nodes[faces[f]]
+        d = np.linalg.norm(x - centre, axis=1) / pad.radius
+        phi = np.where(d < 1, (1 - d ** 2) ** 2, 0.0) * area[f] / len(uv)
+        np.add.at(w, faces[f], N.T @ phi)
+    if w.sum() <= 0:
+        raise MeshError(f"mesh {mesh.name!r}: pad {pad.name!r} has zero area on the surface")
+    return w / w.sum()
+
+
+def _block_map(conn: np.ndarray, dof_to_free: np.ndarray, keys: np.ndarray, n_free: int) -> np.ndarray:
+    """CSC data positions of every (row, col) pair of each block's dofs (nnz where dropped)."""
+    dofs = (3 * conn[:, :, None] + np.arange(3)).reshape(len(conn), -1)
+    fr = dof_to_free[dofs]
+    rows = np.repeat(fr[:, :, None], fr.shape[1], axis=2)
+    cols = np.repeat(fr[:, None, :], fr.shape[1], axis=1)
+    ok = (rows >= 0) & (cols >= 0)
+    k = np.where(ok, cols * n_free + rows, -1).reshape(len(conn), -1)
+    pos = np.searchsorted(keys, k)
+    return np.where(ok.reshape(len(conn), -1), pos, len(keys)).astype(np.int32)
+
+
+def _block_pairs(conn, dof_to_free, n_free):
+    dofs = (3 * conn[:, :, None] + np.arange(3)).reshape(len(conn), -1)
+    fr = dof_to_free[dofs]
+    r = np.repeat(fr[:, :, None], fr.shape[1], axis=2).ravel()
+    c = np.repeat(fr[:, None, :], fr.shape[1], axis=1).ravel()
+    ok = (r >= 0) & (c >= 0)
+    return np.unique(c[ok].astype(np.int64) * n_free + r[ok])
+
+
+def build_model(mesh: Mesh, material: str = "neo_hookean", pads: tuple = (),
+                constraint_EA: float = 0.0) -> Model:
+    """Assemble the static model arrays of a checked mesh.
+
+    mesh: with node set "clamped" (required); optional face set "chamber", node set
+    "constraint_layer" (ordered polyline, needs constraint_EA [N] > 0) and point sets
+    (embedded effectors). pads: Pad specs, in the order of Params.forces.
+    """
+    if material not in MATERIALS:
+        raise ValueError(f"unknown material {material!r}; choose one of {MATERIALS}")
+    if "clamped" not in mesh.node_sets:
+        raise MeshError(f"mesh {mesh.name!r}: node set 'clamped' is required (no rigid-body motion allowed)")
+    quality = check_mesh(mesh)
+    etype = mesh.etype
+    n_nodes = mesh.n_nodes
+    dNdX, qw = element_geometry(mesh.nodes, mesh.cells, etype)
+
+    fixed = np.zeros(3 * n_nodes, bool)
+    fixed[(3 * np.asarray(mesh.node_sets["clamped"])[:, None] + np.arange(3)).ravel()] = True
+    free = np.flatnonzero(~fixed)
+    dof_to_free = -np.ones(3 * n_nodes, np.int64)
+    dof_to_free[free] = np.arange(len(free))
+    n_free = len(free)
+
+    chamber = np.asarray(mesh.face_sets.get("chamber", np.zeros((0, 6), int)), int)
+    if chamber.size and chamber.shape[1] != 6:
+        raise MeshError("chamber faces must be TRI6 (use a TET10 mesh for pressure loads)")
+    layer = np.asarray(mesh.node_sets.get("constraint_layer", np.zeros(0, int)), int)
+    bars = np.stack([layer[:-1], layer[1:]], axis=1) if layer.size > 1 else np.zeros((0, 2), int)
+    clamped = np.zeros(n_nodes, bool)
+    clamped[mesh.node_sets["clamped"]] = True
+    bars = bars[~(clamped[bars[:, 0]] & clamped[bars[:, 1]])]  # segments fixed at both ends do nothing
+    if len(bars) and constraint_EA <= 0:
+        raise ValueError("a constraint layer needs constraint_EA > 0 [N]")
+    bar_l0 = np.linalg.norm(mesh.nodes[bars[:, 1]] - mesh.nodes[bars[:, 0]], axis=1) if len(bars) else np.zeros(0)
+
+    keys = np.unique(np.concatenate([
+        _block_pairs(mesh.cells, dof_to_free, n_free),
+        _block_pairs(chamber, dof_to_free, n_free) if len(chamber) else np.zeros(0, np.int64),
+        _block_pairs(bars, dof_to_free, n_free) if len(bars) else np.zeros(0, np.int64),
+    ]))
+    cols, rows = keys // n_free, keys % n_free
+    indptr = np.concatenate([[0], np.cumsum(np.bincount(cols, minlength=n_free))]).astype(np.int32)
+
+    faces = boundary_faces(mesh)
+    pad_w = np.stack([_pad_weights(mesh, faces, p) for p in pads]) if pads else np.zeros((0, n_nodes))
+    pad_d = []
+    for p in pads:
+        d = -np.asarray(p.normal, float) if p.direction is None else np.asarray(p.direction, float)
+        pad_d.append(d / np.linalg.norm(d))
+    pad_d = np.array(pad_d).reshape(-1, 3)
+
+    Nq, _ = tet_shape(etype.quad_points, etype.n_nodes)  # (n_q, n_en)
+    nodal_volume = np.zeros(n_nodes)
+    np.add.at(nodal_volume, mesh.cells, qw @ Nq)
+
+    effectors = {}
+    for name, pts in mesh.point_sets.items():
+        emb = embed_points(mesh, pts, set_name=name)
+        effectors[name] = (jnp.asarray(emb.element), jnp.asarray(emb.N), jnp.asarray(emb.dNdX))
+
+    static = ModelStatic(mesh, material, n_free, indptr, rows.astype(np.int32),
+                         tuple(p.name for p in pads), tuple(effectors), quality)
+    empty_map = np.zeros((0, 1), np.int32)
+    model = Model(
+        nodes=jnp.asarray(mesh.nodes), cells=jnp.asarray(mesh.cells), dNdX=jnp.asarray(dNdX),
+        qweights=jnp.asarray(qw), free=jnp.asarray(free), pad_weights=jnp.asarray(pad_w),
+        pad_dirs=jnp.asarray(pad_d), nodal_volume=jnp.asarray(nodal_volume),
+        chamber=jnp.asarray(chamber), chamber_v0=jnp.asarray(0.0), bars=jnp.asarray(bars),
+        bar_l0=jnp.asarray(bar_l0), bar_EA=jnp.asarray(float(constraint_EA)),
+        tet_map=jnp.asarray(_block_map(mesh.cells, dof_to_free, keys, n_free)),
+        face_map=jnp.asarray(_block_map(chamber, dof_to_free, keys, n_free) if len(chamber) else empty_map),
+        bar_map=jnp.asarray(_block_map(bars, dof_to_free, keys, n_free) if len(bars) else empty_map),
+        effectors=effectors, static=static,
+    )
+    v0 = chamber_volume(model, jnp.zeros((n_nodes, 3))) if len(chamber) else 0.0
+    return replace(model, chamber_v0=jnp.asarray(v0))
+
+
+# ---------------------------------------------------------------- energy
+
+
+def full_displacement(model: Model, u: jax.Array) -> jax.Array:
+    """(n_nodes, 3) displacement [m] from the free dof vector u (n_free,), zero where clamped."""
+    n = model.nodes.shape[0]
+    return jnp.zeros(3 * n, u.dtype).at[model.free].set(u).reshape(n, 3)
+
+
+def _deformation_gradients(u_e, dNdX):
+    """F (n_q, 3, 3) at the quadrature points of one element from its nodal u_e (n_en, 3)."""
+    return jnp.eye(3) + jnp.einsum("ai,qaj->qij", u_e, dNdX)
+
+
+def _tet_energy(material, u_e, dNdX, w, E, nu):
+    F = _deformation_gradients(u_e, dNdX)
+    psi = jax.vmap(energy_density, in_axes=(None, 0, None, None))(material, F, E, nu)
+    return jnp.dot(w, psi)
+
+
+def _tet_hessian(material, u_e, dNdX, w, E, nu):
+    """Element stiffness (3 n_en, 3 n_en): sum_q w_q B_q^T C(F_q) B_q with the material
+    tangent C = dP/dF (9 x 9) by forward-mode autodiff of the closed-form stress -- far cheaper than differentiating the
+    element energy twice with respect to all 3 n_en dofs."""
+    F = _deformation_gradients(u_e, dNdX)
+    C = jax.vmap(jax.jacfwd(first_piola, argnums=1), in_axes=(None, 0, None, None))(material, F, E, nu)
+    # dF_ij / du_ak = delta_ik dN_a/dX_j
+    K = jnp.einsum("q,qijkl,qaj,qbl->aibk", w, C, dNdX, dNdX)
+    n = u_e.shape[0] * 3
+    return K.reshape(n, n)
+
+
+_Q_N, _Q_DN = tri_shape(np.concatenate([1 - TRI_QUAD_POINTS[:, 1:].sum(1, keepdims=True),
+                                        TRI_QUAD_POINTS[:, 1:]], axis=1), 6)
+
+
+def _face_volume(x_f):
+    """(1/3) int x . n dA over one TRI6 face with nodal positions x_f (6, 3), exact (degree 4)."""
+    x = _Q_N @ x_f
+    xu = jnp.einsum("qa,ai->qi", _Q_DN[:, :, 0], x_f)
+    xv = jnp.einsum("qa,ai->qi", _Q_DN[:, :, 1], x_f)
+    return jnp.sum(TRI_QUAD_WEIGHTS * 0.5 * jnp.einsum("qi,qi->q", x, jnp.cross(xu, xv))) / 3.0
+
+
+def chamber_volume(model: Model, u_full: jax.Array) -> jax.Array:
+    """Enclosed chamber volume [m^3] at nodal displacement u_full (n_nodes, 3)."""
+    x = model.nodes + u_full
+    return jnp.sum(jax.vmap(_face_volume)(x[model.chamber]))
+
+
+def _bar_energy(x_b, l0, EA):
+    l = jnp.linalg.norm(x_b[1] - x_b[0])
+    return 0.5 * EA / l0 * (l - l0) ** 2
+
+
+def external_forces(model: Model, params: Params) -> jax.Array:
+    """Dead nodal loads (n_nodes, 3) [N]: pad forces along their directions plus gravity."""
+    pads = jnp.einsum("k,kn,ki->ni", params.forces, model.pad_weights, model.pad_dirs)
+    return pads + params.density * model.nodal_volume[:, None] * params.gravity[None, :]
+
+
+def _tet_forces(material, u_e, dNdX, w, E, nu):
+    """Element internal forces (n_en, 3) [N]: sum_q w_q P(F_q) grad N_a."""
+    F = _deformation_gradients(u_e, dNdX)
+    P = jax.vmap(first_piola, in_axes=(None, 0, None, None))(material, F, E, nu)
+    return jnp.einsum("q,qij,qaj->ai", w, P, dNdX)
+
+
+def _energy_without_body(model: Model, u: jax.Array, params: Params) -> jax.Array:
+    U = full_displacement(model, u)
+    e = -jnp.sum(external_forces(model, params) * U)
+    if model.chamber.shape[0]:
+        e = e - params.scale * params.pressure * (chamber_volume(model, U) - model.chamber_v0)
+    if model.bars.shape[0]:
+        x = model.nodes + U
+        e = e + jnp.sum(jax.vmap(_bar_energy, in_axes=(0, 0, None))(x[model.bars], model.bar_l0, model.bar_EA))
+    return e
+
+
+def energy(model: Model, u: jax.Array, params: Params) -> jax.Array:
+    """Total potential energy Pi(u) [J] of the free dof vector u (n_free,) [m]."""
+    U = full_displacement(model, u)
+    e_body = jnp.sum(jax.vmap(_tet_energy, in_axes=(None, 0, 0, 0, None, None))(
+        model.static.material, U[model.cells], model.dNdX, model.qweights, params.E, params.nu))
+    return params.scale * e_body + _energy_without_body(model, u, params)
+
+
+def residual(model: Model, u: jax.Array, params: Params) -> jax.Array:
+    """r = dPi/du (n_free,) [N]: internal minus external forces at the free dofs."""
+    U = full_displacement(model, u)
+    fe = jax.vmap(_tet_forces, in_axes=(None, 0, 0, 0, None, None))(
+        model.static.material, U[model.cells], model.dNdX, model.qweights, params.E, params.nu)
+    f_body = jnp.zeros_like(U).at[model.cells].add(params.scale * fe).reshape(-1)[model.free]
+    return f_body + jax.grad(_energy_without_body, argnums=1)(model, u, params)
+
+
+def tangent_values(model: Model, u: jax.Array, params: Params) -> jax.Array:
+    """Tangent stiffness K = d^2 Pi / du^2 as CSC data (nnz,) on model.static's pattern [N/m].
+
+    Element Hessians are computed by vmapped autodiff and summed into the fixed pattern with
+    one segment sum (no Python loop over elements)."""
+    U = full_displacement(model, u)
+    nnz = model.static.nnz
+    mat = model.static.material
+
+    He = jax.vmap(_tet_hessian, in_axes=(None, 0, 0, 0, None, None))(
+        mat, U[model.cells], model.dNdX, model.qweights, params.E, params.nu)
+    data = jnp.zeros(nnz + 1, u.dtype).at[model.tet_map.ravel()].add((params.scale * He).ravel())
+    if model.chamber.shape[0]:
+        x = model.nodes + U
+        Hf = jax.vmap(jax.hessian(lambda xf: _face_volume(xf.reshape(6, 3))))(
+            x[model.chamber].reshape(model.chamber.shape[0], -1))
+        data = data.at[model.face_map.ravel()].add((-params.scale * params.pressure * Hf).ravel())
+    if model.bars.shape[0]:
+        x = model.nodes + U
+        Hb = jax.vmap(jax.hessian(lambda xb, l0: _bar_energy(xb.reshape(2, 3), l0, model.bar_EA)))(
+            x[model.bars].reshape(model.bars.shape[0], -1), model.bar_l0)
+        data = data.at[model.bar_map.ravel()].add(Hb.ravel())
+    return data[:nnz]
+
+
+# ---------------------------------------------------------------- effectors
+
+
+def effector_positions(model: Model, u_full: jax.Array, name: str) -> jax.Array:
+    """Current positions (k, 3) [m] of the embedded point set `name` (SOFA PositionEffector)."""
+    elem, N, _ = model.effectors[name]
+    x = (model.nodes + u_full)[model.cells[elem]]  # (k, n_en, 3)
+    return jnp.einsum("ka,kai->ki", N, x)
+
+
+def effector_tangents(model: Model, u_full: jax.Array, name: str, direction=(1.0, 0.0, 0.0)) -> jax.Array:
+    """Deformed images F d (k, 3) of a reference material direction d at the embedded points."""
+    elem, _, dNdX = model.effectors[name]
+    ue = u_full[model.cells[elem]]
+    d = jnp.asarray(direction, float)
+    return d[None, :] + jnp.einsum("kai,kaj,j->ki", ue, dNdX, d)
+
+
+def effector_angles(model: Model, u_full: jax.Array, name: str, plane=(0, 2)) -> jax.Array:
+    """Orientation (k,) [rad] of the sensor-line tangent in a bending plane, atan2(t_b, t_a).
+
+    Zero at rest for a line along the plane's first axis; atan2 of the tangent has a finite
+    gradient at the rest state (a polar decomposition or SVD of F would not)."""
+    t = effector_tangents(model, u_full, name)
+    return jnp.arctan2(t[:, plane[1]], t[:, plane[0]])
+
+
+def constraint_length_error(model: Model, u_full: jax.Array) -> jax.Array:
+    """Largest relative length change (l - l0)/l0 of the constraint-layer segments [-]."""
+    x = model.nodes + u_full
+    l = jnp.linalg.norm(x[model.bars[:, 1]] - x[model.bars[:, 0]], axis=1)
+    return jnp.max(jnp.abs(l - model.bar_l0) / model.bar_l0)
+
+
+def total_length_error(model: Model, u_full: jax.Array) -> jax.Array:
+    """Relative change of the constraint layer's total length [-] (signed)."""
+    x = model.nodes + u_full
+    l = jnp.linalg.norm(x[model.bars[:, 1]] - x[model.bars[:, 0]], axis=1)
+    return jnp.sum(l) / jnp.sum(model.bar_l0) - 1.0
