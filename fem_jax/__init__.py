@@ -3,6 +3,6 @@ from .element import ELEMENTS, TET4, TET10
 from .materials import MATERIALS, cauchy_stress, energy_density, lame
 from .mesh import Mesh, MeshError, box_mesh, boundary_faces, check_mesh, embed_points, mesh_from_stl, with_sets
 from .model import (Model, Pad, Params, build_model, chamber_volume, constraint_length_error, effector_angles,
-                    effector_positions, energy, external_forces, full_displacement, make_params, residual,
+                    effector_positions, energy, external_forces, full_displacement, internal_forces, make_params, residual,
                     tangent_values, total_length_error)
 from .solver import EquilibriumResult, NewtonOptions, equilibrium, scale_loads, solve_full

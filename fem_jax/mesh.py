@@ -139,10 +139,14 @@ def winding_number(points: np.ndarray, triangles: np.ndarray, chunk: int = 2048)
 
 
 def grid_lines_from_surface(surf, max_cell: tuple[float, float, float]) -> list[np.ndarray]:
-    """Grid lines per axis: the STL's distinct vertex coordinates, subdivided to max_cell [m]."""
+    """Grid lines per axis: the STL's distinct vertex coordinates, subdivided to max_cell [m].
+
+    STL stores float32, so coordinates are snapped to 0.1 um before use (0.12 m would
+    otherwise come back as 0.11999999731 m and named points on the faces would fall outside).
+    """
     lines = []
     for axis in range(3):
-        feats = np.unique(np.round(surf.vertices[:, axis], 12))
+        feats = np.unique(np.round(surf.vertices[:, axis].astype(float), 7))
         pts = [feats[0]]
         for lo, hi in zip(feats[:-1], feats[1:]):
             n = max(1, int(np.ceil((hi - lo) / max_cell[axis] - 1e-9)))
@@ -155,7 +159,7 @@ def solid_cells(surf, lines) -> np.ndarray:
     """Occupancy (nx, ny, nz) of grid cells whose centre lies inside the surface."""
     centres = [0.5 * (l[1:] + l[:-1]) for l in lines]
     grid = np.stack(np.meshgrid(*centres, indexing="ij"), axis=-1).reshape(-1, 3)
-    wn = winding_number(grid, surf.triangles)
+    wn = winding_number(grid, np.asarray(surf.triangles, float))
     return (wn > 0.5).reshape([len(c) for c in centres])
 
 
@@ -282,7 +286,7 @@ def check_mesh(mesh: Mesh, rel_volume_tol: float = 1e-9) -> dict:
     if mesh.cells.min() < 0 or mesh.cells.max() >= mesh.n_nodes:
         raise MeshError(f"{where}: cells reference node indices outside 0..{mesh.n_nodes - 1}")
     corners = mesh.nodes[mesh.cells[:, :4]]
-    _, vol = barycentric_gradients(corners)
+    vol = np.linalg.det(corners[:, 1:] - corners[:, :1]) / 6.0  # no inverse: may be singular
     edges = np.linalg.norm(corners[:, [1, 2, 3, 2, 3, 3]] - corners[:, [0, 0, 0, 1, 1, 2]], axis=-1)
     scaled = vol / edges.mean(axis=1) ** 3
     bad = np.flatnonzero(scaled <= rel_volume_tol)

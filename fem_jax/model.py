@@ -346,12 +346,17 @@ def energy(model: Model, u: jax.Array, params: Params) -> jax.Array:
     return params.scale * e_body + _energy_without_body(model, u, params)
 
 
-def residual(model: Model, u: jax.Array, params: Params) -> jax.Array:
-    """r = dPi/du (n_free,) [N]: internal minus external forces at the free dofs."""
-    U = full_displacement(model, u)
+def internal_forces(model: Model, U: jax.Array, params: Params) -> jax.Array:
+    """Elastic nodal forces (n_nodes, 3) [N] of the body at nodal displacement U (n_nodes, 3),
+    scale factor included; at the clamped nodes they are the negated support reactions."""
     fe = jax.vmap(_tet_forces, in_axes=(None, 0, 0, 0, None, None))(
         model.static.material, U[model.cells], model.dNdX, model.qweights, params.E, params.nu)
-    f_body = jnp.zeros_like(U).at[model.cells].add(params.scale * fe).reshape(-1)[model.free]
+    return jnp.zeros_like(U).at[model.cells].add(params.scale * fe)
+
+
+def residual(model: Model, u: jax.Array, params: Params) -> jax.Array:
+    """r = dPi/du (n_free,) [N]: internal minus external forces at the free dofs."""
+    f_body = internal_forces(model, full_displacement(model, u), params).reshape(-1)[model.free]
     return f_body + jax.grad(_energy_without_body, argnums=1)(model, u, params)
 
 

@@ -29,14 +29,18 @@ class NewtonOptions(NamedTuple):
     included) [-]; stall_rtol: also converged when ||r|| <= stall_rtol * ||f_ext|| and a
     Newton step no longer halves it (round-off floor); max_iters: total Newton iterations over all load steps; max_step_iters:
     iterations before a load step is halved; line_search_steps: step halvings tried;
-    min_load_step: smallest load increment before giving up [-]; linear_solver: backend name.
+    min_step_length: a line-search step shorter than this halves the load increment instead;
+    initial_load_step: first load increment [-]; min_load_step: smallest load increment
+    before giving up [-]; linear_solver: backend name.
     """
 
     rtol: float = 1e-8
     stall_rtol: float = 1e-6
-    max_iters: int = 60
-    max_step_iters: int = 12
+    max_iters: int = 200
+    max_step_iters: int = 30
     line_search_steps: int = 8
+    min_step_length: float = 0.0
+    initial_load_step: float = 0.25
     min_load_step: float = 1.0 / 64
     linear_solver: str = "superlu"
 
@@ -67,6 +71,8 @@ def _newton(model: Model, params: Params, u0: jax.Array, opts: NewtonOptions) ->
         return jnp.where(jnp.isfinite(e), e, jnp.inf)
 
     def newton_step(u, p, r):
+        """One Newton step with a backtracking (Armijo) line search on the energy.
+        Returns the new iterate and the accepted step length."""
         K = tangent_values(model, u, p)
         du = linsolve.solve(model.static, K, -r, method=opts.linear_solver)
         e0 = finite_energy(u, p)
@@ -82,15 +88,21 @@ def _newton(model: Model, params: Params, u0: jax.Array, opts: NewtonOptions) ->
             alpha = 0.5 * alpha
             return alpha, finite_energy(u + alpha * du, p), k + 1
 
-        alpha, _, _ = jax.lax.while_loop(cond, body, (jnp.ones((), dtype), finite_energy(u + du, p), 0))
-        step = alpha * du
-        return jnp.where(jnp.all(jnp.isfinite(step)), u + step, jnp.full_like(u, jnp.nan))
+        alpha, e, _ = jax.lax.while_loop(cond, body, (jnp.ones((), dtype), finite_energy(u + du, p), 0))
+        ok = jnp.all(jnp.isfinite(du)) & jnp.isfinite(e)
+        return jnp.where(ok, u + alpha * du, jnp.full_like(u, jnp.nan)), jnp.where(ok, alpha, 0.0)
 
-    # carry: u, u_accepted, t_accepted, dt, iterations in this step, total iterations, |r|, status
+    def predict(u_acc, t_acc, u_prev, t_prev, t_next):
+        """Secant predictor along the load path (zero slope on the first step)."""
+        span = t_acc - t_prev
+        slope = jnp.where(span > 0, (t_next - t_acc) / jnp.where(span > 0, span, 1.0), 0.0)
+        return u_acc + slope * (u_acc - u_prev)
+
+    # carry: u, (u, t) accepted, (u, t) accepted before, dt, iterations in step, total, |r|, status
     RUNNING, CONVERGED, FAILED = 0, 1, 2
 
     def body(c):
-        u, u_acc, t_acc, dt, k, n, rn_prev, status = c
+        u, u_acc, t_acc, u_prev, t_prev, dt, k, n, rn_prev, status = c
         t = jnp.minimum(t_acc + dt, 1.0)
         p = scale_loads(params, t)
         r = residual(model, u, p)
@@ -101,27 +113,35 @@ def _newton(model: Model, params: Params, u0: jax.Array, opts: NewtonOptions) ->
 
         def accept(_):
             done = t >= 1.0
-            st = jnp.where(done, CONVERGED, RUNNING)
-            return u, u, t, jnp.where(done, dt, jnp.minimum(2.0 * dt, 1.0 - t)), 0, n, rn, st
+            ndt = jnp.where(done, dt, jnp.minimum(2.0 * dt, 1.0 - t))
+            un = predict(u, t, u_acc, t_acc, jnp.minimum(t + ndt, 1.0))
+            return un, u, t, u_acc, t_acc, ndt, 0, n, jnp.inf * rn, jnp.where(done, CONVERGED, RUNNING)
 
         def cut(_):
             ndt = 0.5 * dt
             st = jnp.where(ndt < opts.min_load_step, FAILED, RUNNING)
-            return u_acc, u_acc, t_acc, ndt, 0, n, rn, st
+            un = predict(u_acc, t_acc, u_prev, t_prev, t_acc + ndt)
+            return un, u_acc, t_acc, u_prev, t_prev, ndt, 0, n, jnp.inf * rn, st
 
         def step(_):
-            un = newton_step(u, p, r)
+            un, alpha = newton_step(u, p, r)
+            # a heavily damped step means the load increment is too large for Newton's
+            # linearisation (typical of slender bodies rotating): retry a smaller increment
+            give_up = (alpha < opts.min_step_length) & (dt > opts.min_load_step)
+            kk = jnp.where(give_up, opts.max_step_iters, k + 1)
             st = jnp.where(n + 1 >= opts.max_iters, FAILED, RUNNING)
-            return un, u_acc, t_acc, dt, k + 1, n + 1, rn, st
+            return un, u_acc, t_acc, u_prev, t_prev, dt, kk, n + 1, rn, st
 
         branch = jnp.where(ok, 0, jnp.where(bad, 1, 2))
         return jax.lax.switch(branch, (accept, cut, step), None)
 
-    init = (u0, u0, jnp.zeros((), dtype), jnp.ones((), dtype), 0, 0, jnp.inf * jnp.ones((), dtype), RUNNING)
+    zero = jnp.zeros((), dtype)
+    dt0 = jnp.asarray(opts.initial_load_step, dtype)
+    init = (u0, u0, zero, u0, zero, dt0, 0, 0, jnp.inf * jnp.ones((), dtype), RUNNING)
     # a zero load is solved by u = 0 exactly
-    init = jax.lax.cond(ref == 0, lambda c: (jnp.zeros_like(u0),) * 2 + (jnp.ones((), dtype),) + c[3:7]
+    init = jax.lax.cond(ref == 0, lambda c: (jnp.zeros_like(u0),) * 2 + (jnp.ones((), dtype),) + c[3:9]
                         + (CONVERGED,), lambda c: c, init)
-    u, u_acc, t_acc, _, _, n, rn, status = jax.lax.while_loop(lambda c: c[-1] == RUNNING, body, init)
+    u, u_acc, t_acc, _, _, _, _, n, rn, status = jax.lax.while_loop(lambda c: c[-1] == RUNNING, body, init)
     converged = status == CONVERGED
     return EquilibriumResult(jnp.where(converged, u, u_acc), n, rn, converged, t_acc)
 

@@ -73,11 +73,17 @@ else
   export PETSC_CONFIGURE_OPTIONS="${PETSC_CONFIGURE_OPTIONS:-$opts}"
   log "building $PETSC_SPEC + $PETSC4PY_SPEC from source (several minutes)"
   log "PETSC_CONFIGURE_OPTIONS=$PETSC_CONFIGURE_OPTIONS"
-  # The petsc sdist is installed first (non-isolated build of petsc4py then
-  # finds it) so a failure points clearly at the PETSc configure step.
-  "${PIP[@]}" install -q cython "$PETSC_SPEC" -v 2>&1 | grep -E "^(=|\*|Error|error)|Configure|Compiling|Installing" || true
-  "$VENV/bin/python" -c "import petsc" || { echo "PETSc build failed" >&2; exit 1; }
-  "${PIP[@]}" install -q --no-build-isolation "$PETSC4PY_SPEC"
+  # PETSc is installed first so that the non-isolated petsc4py build finds
+  # it and a failure points clearly at one of the two steps.
+  BUILD_LOG="$VENV/petsc-build.log"
+  log "full build log: $BUILD_LOG"
+  if ! "${PIP[@]}" install -v cython "$PETSC_SPEC" >"$BUILD_LOG" 2>&1; then
+    tail -40 "$BUILD_LOG" >&2; echo "PETSc build failed" >&2; exit 1
+  fi
+  log "PETSc built; building petsc4py"
+  if ! "${PIP[@]}" install -v --no-build-isolation "$PETSC4PY_SPEC" >>"$BUILD_LOG" 2>&1; then
+    tail -40 "$BUILD_LOG" >&2; echo "petsc4py build failed" >&2; exit 1
+  fi
 fi
 
 # --- jax-fem itself -----------------------------------------------------------

@@ -12,12 +12,14 @@ TET4; clamped (K,) node ids fixed in x,y,z; load_face_x (plane of the loaded
 end face); traction (3,) [Pa] dead load on that face; E [Pa]; nu.
 
 Prints a single JSON line on stdout (everything else goes to stderr).
+Large dead loads are applied by adaptive load stepping (see solve_path).
 """
 import argparse
 import contextlib
 import io
 import json
 import logging
+import os
 import statistics
 import sys
 import time
@@ -30,15 +32,16 @@ import jax.numpy as np
 
 # jax_fem prints an ASCII-art banner to stdout on import; keep stdout for JSON.
 with contextlib.redirect_stdout(io.StringIO()):
-    import jax_fem
     from jax_fem.basis import get_elements
     from jax_fem.generate_mesh import Mesh
     from jax_fem.problem import Problem
     from jax_fem.solver import ad_wrapper, solver
 import basix
 
-# jax-fem logs every Newton step at DEBUG level; that costs time and noise.
-logging.getLogger("jax_fem").setLevel(logging.WARNING)
+# jax-fem logs every Newton step at DEBUG level, which costs time; set
+# JAXFEM_DEBUG=1 to see its residual history on stderr.
+logging.getLogger("jax_fem").setLevel(
+    logging.DEBUG if os.environ.get("JAXFEM_DEBUG") else logging.WARNING)
 
 
 def jaxfem_version():
@@ -86,19 +89,25 @@ def vtk_to_jaxfem_permutation(ele_type):
 # --------------------------------------------------------------------------
 # Problem definition
 # --------------------------------------------------------------------------
+class NewtonStalled(RuntimeError):
+    pass
+
+
 class NeoHookeanDeadLoad(Problem):
     """Compressible Neo-Hookean solid with a dead traction on one face.
 
-    E is carried as a per-quadrature-point internal variable (rather than a
-    Python constant) because that is the only route by which jax-fem's
-    ad_wrapper can differentiate the solution with respect to it.
+    E is a per-quadrature-point internal variable (not a Python constant)
+    because that is the only route by which jax-fem's ad_wrapper can
+    differentiate the solution with respect to it.  The traction is likewise a
+    surface internal variable: jax-fem jits its kernels once, so a constant
+    captured in the surface map could not be changed between load steps.
     """
 
-    def custom_init(self, nu, traction, max_newton):
+    def custom_init(self, nu, max_newton):
         self.nu = float(nu)
-        self.traction = np.asarray(traction, dtype=np.float64)
         self.max_newton = max_newton
         self.newton_calls = 0
+        self.assemblies = 0  # never reset: includes cut-back attempts
 
     def get_tensor_map(self):
         nu = self.nu
@@ -121,21 +130,26 @@ class NeoHookeanDeadLoad(Problem):
     def get_surface_maps(self):
         # jax-fem adds  +int(map(u,x) . v) dA  to the residual R(u) = 0, so an
         # applied traction t enters with a minus sign.
-        def dead_traction(u, x):
-            return -self.traction
+        def dead_traction(u, x, t):
+            return -t
         return [dead_traction]
 
     def set_params(self, E):
         fe = self.fes[0]
         self.internal_vars = [E * np.ones((fe.num_cells, fe.num_quads))]
 
+    def set_traction(self, t):
+        shape = (len(self.boundary_inds_list[0]), self.fes[0].num_face_quads, 3)
+        self.internal_vars_surfaces = [[np.broadcast_to(np.asarray(t), shape)]]
+
     def newton_update(self, sol_list):
         # jax-fem's Newton loop has no iteration cap and does not report its
         # count; this hook gives both (one call per residual+tangent build,
-        # plus one in the adjoint pass, hence the +2 slack).
+        # one more for the initial residual and one in the adjoint pass).
         self.newton_calls += 1
+        self.assemblies += 1
         if self.newton_calls > self.max_newton + 2:
-            raise RuntimeError(f"Newton did not converge in {self.max_newton} iterations")
+            raise NewtonStalled(f"no convergence in {self.max_newton} Newton iterations")
         return super().newton_update(sol_list)
 
 
@@ -203,7 +217,7 @@ def write_test_mesh(path, tet4=False, L=0.12, b=0.01, h=0.002, n=(12, 2, 1),
 # --------------------------------------------------------------------------
 def timed(fn):
     t0 = time.perf_counter()
-    out = jax.block_until_ready(fn())
+    out = fn()
     return out, 1e3 * (time.perf_counter() - t0)
 
 
@@ -212,8 +226,18 @@ def main():
     ap.add_argument("mesh", help="input npz (or output path with --write-test-mesh)")
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--rel-tol", type=float, default=1e-8,
-                    help="Newton stop: ||R|| / ||R0|| (R0 = residual at u=0)")
-    ap.add_argument("--max-newton", type=int, default=50)
+                    help="Newton stop: ||R|| <= rel_tol * ||f_ext|| (full load)")
+    ap.add_argument("--abs-tol", type=float, default=0.0,
+                    help="floor for the Newton threshold [N], for loads so small "
+                         "that rel-tol falls below round-off")
+    ap.add_argument("--max-newton", type=int, default=25,
+                    help="per load step; more counts as divergence and cuts the step")
+    ap.add_argument("--load-steps", type=int, default=1,
+                    help="initial number of load increments (adapted on divergence)")
+    ap.add_argument("--easy-iters", type=int, default=5,
+                    help="double the increment after a step converging in this many iterations")
+    ap.add_argument("--min-increment", type=float, default=1e-4,
+                    help="give up once the load increment shrinks below this fraction")
     ap.add_argument("--no-grad", action="store_true", help="skip the adjoint gradient timing")
     ap.add_argument("--check-grad", action="store_true",
                     help="also compare d(tip)/dE to a central finite difference")
@@ -243,8 +267,9 @@ def main():
     # Geometric tolerance for picking the load face, relative to model size.
     tol = 1e-8 * float(onp.ptp(nodes, axis=0).max())
     face_nodes = onp.flatnonzero(onp.abs(nodes[:, 0] - load_x) <= tol)
-    clamped_j = np.asarray(clamped)
-    is_clamped = lambda x, ind: np.isin(ind, clamped_j)
+    # A lookup mask (not np.isin) keeps jax-fem's vmapped node test O(N).
+    clamped_mask = np.zeros(len(nodes), dtype=bool).at[clamped].set(True)
+    is_clamped = lambda x, ind: clamped_mask[ind]
     zero = lambda x: 0.0
     dirichlet = [[is_clamped] * 3, [0, 1, 2], [zero] * 3]
     on_load_face = lambda x: np.isclose(x[0], load_x, atol=tol, rtol=0.0)
@@ -254,7 +279,7 @@ def main():
         mesh=Mesh(nodes, cells, ele_type=ele_type), vec=3, dim=3,
         ele_type=ele_type, dirichlet_bc_info=dirichlet,
         location_fns=[on_load_face],
-        additional_info=(nu, traction, args.max_newton))
+        additional_info=(nu, args.max_newton))
     setup_ms = 1e3 * (time.perf_counter() - t0)
 
     # Cheap guards against a broken mesh/ordering: inverted or mis-ordered
@@ -268,26 +293,66 @@ def main():
     if face_area <= 0.0:
         raise RuntimeError(f"no faces found on plane x = {load_x}")
 
-    opts = {"umfpack_solver": {}, "rel_tol": args.rel_tol, "tol": 0.0}
     E = np.asarray(E0, dtype=np.float64)
+    # One absolute stopping threshold for every load step: rel_tol times the
+    # full-load external force norm ||R(u=0)||.  (jax-fem's own rel_tol is
+    # relative to each step's starting residual, which for a load increment
+    # is tiny and can sit below round-off.)  With one step this is exactly
+    # jax-fem's rel_tol criterion, since R(0) is then the first residual.
     problem.set_params(E)
+    problem.set_traction(traction)
+    r0 = problem.compute_residual([np.zeros((len(nodes), 3))])[0].at[clamped].set(0.0)
+    f_ext_norm = float(np.linalg.norm(r0))
+    newton_tol = max(args.rel_tol * f_ext_norm, args.abs_tol)
+    base_opts = {"umfpack_solver": {}, "rel_tol": 0.0, "tol": newton_tol}
 
     def tip(sol):
         return np.mean(sol[face_nodes], axis=0)
 
-    def forward():
-        problem.newton_calls = 0
-        return solver(problem, opts)[0]
+    def solve_path(E):
+        """Dead-load continuation to full load (jax-fem has none of its own).
 
-    sol, first_ms = timed(forward)  # warm-up: includes JIT compilation
-    newton_iters = problem.newton_calls - 1
-    fwd_times = [timed(forward)[1] for _ in range(args.repeats)]
+        Starts with increments of 1/--load-steps, halves an increment whose
+        Newton solve diverges (NaN, i.e. J <= 0 somewhere) or stalls, and
+        grows it again after easy steps.  Deterministic for given inputs.
+        """
+        problem.set_params(E)
+        lam, dlam, sol = 0.0, 1.0 / args.load_steps, None
+        iters, cutbacks = [], 0
+        while lam < 1.0:
+            trial = min(lam + dlam, 1.0)
+            problem.set_traction(traction * trial)
+            opts = base_opts if sol is None else dict(base_opts, initial_guess=[sol])
+            problem.newton_calls = 0
+            try:
+                new = solver(problem, opts)[0]
+            except (AssertionError, NewtonStalled):  # jax-fem asserts on NaN
+                cutbacks += 1
+                dlam *= 0.5
+                if dlam < args.min_increment:
+                    raise RuntimeError(
+                        f"continuation stalled at load factor {lam:.4g}: Newton keeps "
+                        "diverging, or rel_tol*||f_ext|| is below the residual's "
+                        "round-off floor (tiny loads: loosen --rel-tol or set --abs-tol)"
+                    ) from None
+                continue
+            sol, lam = new, trial
+            iters.append(problem.newton_calls - 1)
+            if iters[-1] <= args.easy_iters:
+                dlam *= 2.0
+        return jax.block_until_ready(sol), iters, cutbacks
+
+    (sol, iters, cutbacks), first_ms = timed(lambda: solve_path(E))  # warm-up incl. JIT
+    problem.assemblies = 0
+    fwd_times = [timed(lambda: solve_path(E))[1] for _ in range(args.repeats)]
+    assemblies_per_solve = problem.assemblies // max(args.repeats, 1)
     tip_disp = onp.asarray(tip(sol))
 
     out = {
         "jaxfem_version": jaxfem_version(),
         "jax_version": jax.__version__,
         "backend": jax.default_backend(),
+        "linear_solver": "umfpack_solver (scipy.sparse.linalg.spsolve)",
         "ele_type": ele_type,
         "n_nodes": int(len(nodes)),
         "n_cells": int(len(cells)),
@@ -298,8 +363,15 @@ def main():
         "first_solve_ms": round(first_ms, 2),
         "forward_ms": round(statistics.median(fwd_times), 2),
         "forward_ms_all": [round(t, 2) for t in fwd_times],
-        "newton_iters": newton_iters,
+        "load_steps": len(iters),
+        "load_cutbacks": cutbacks,
+        "newton_iters": int(sum(iters)),
+        "newton_iters_per_step": iters,
+        "assemblies_per_solve": assemblies_per_solve,
+        "ms_per_assembly_and_solve": round(statistics.median(fwd_times) / max(assemblies_per_solve, 1), 2),
         "rel_tol": args.rel_tol,
+        "newton_tol_N": newton_tol,
+        "newton_criterion": "||R|| <= rel_tol * ||f_ext(full load)|| in every load step",
         "tip_disp_m": tip_disp.tolist(),
         "volume_m3": volume,
         "load_face_area_m2": face_area,
@@ -309,7 +381,12 @@ def main():
     if args.no_grad:
         out.update(grad_ms=None, grad_note="skipped (--no-grad)")
     else:
-        fwd_pred = ad_wrapper(problem, solver_options=opts,
+        # The implicit adjoint only needs the final equilibrium, so the
+        # continuation runs outside AD and its converged state seeds
+        # ad_wrapper's solve, which then stops after one residual check.
+        # ad_wrapper keeps a reference to final_opts, hence the mutation.
+        final_opts = dict(base_opts)
+        fwd_pred = ad_wrapper(problem, solver_options=final_opts,
                               adjoint_solver_options={"umfpack_solver": {}})
 
         def objective(E):
@@ -317,21 +394,26 @@ def main():
             return np.sum(tip(fwd_pred(E)[0]))
 
         value_and_grad = jax.value_and_grad(objective)
-        (_, g), _ = timed(lambda: value_and_grad(E))  # warm-up
-        grad_times = [timed(lambda: value_and_grad(E))[1] for _ in range(args.repeats)]
+
+        def forward_and_grad(E):
+            final_opts["initial_guess"] = [solve_path(E)[0]]
+            problem.set_traction(traction)
+            return jax.block_until_ready(value_and_grad(E))
+
+        (_, g), _ = timed(lambda: forward_and_grad(E))  # warm-up
+        grad_times = [timed(lambda: forward_and_grad(E))[1] for _ in range(args.repeats)]
         out.update(grad_ms=round(statistics.median(grad_times), 2),
                    grad_ms_all=[round(t, 2) for t in grad_times],
-                   grad_note="forward Newton solve + jax-fem ad_wrapper adjoint "
-                             "(one extra tangent assembly + SuperLU solve)",
+                   grad_note="full forward solve + jax-fem ad_wrapper implicit adjoint "
+                             "(one tangent assembly + SuperLU solve + VJP in E); "
+                             "objective = sum of mean load-face displacement",
                    dtip_dE=float(g))
         if args.check_grad:
             # Relative step balances truncation against the Newton tolerance.
             dE = 1e-4 * E0
-            fp = float(np.sum(tip(fwd_pred(E + dE)[0])))
-            fm = float(np.sum(tip(fwd_pred(E - dE)[0])))
+            fp, fm = (float(np.sum(tip(solve_path(E + s * dE)[0]))) for s in (1, -1))
             fd = (fp - fm) / (2 * dE)
             out.update(dtip_dE_fd=fd, grad_rel_err=abs(float(g) - fd) / abs(fd))
-        problem.set_params(E)
 
     print(json.dumps(out))
 

@@ -1,0 +1,211 @@
+"""The two devices of DESIGN.md: the flexible strip and the pneumatic soft finger.
+
+Geometry is parametric (dimensions below, SI units, documented in meshes/README.md), written
+as STL surfaces into meshes/ and meshed from those STL files (fem_jax.mesh). Frames: x along
+the body from the clamped base (x = 0), z the bending direction, y the width. The strip is
+mounted with its bending plane (x-z) horizontal, so gravity, when switched on, acts along y
+by default.
+
+Run `python -m fem_jax.devices` to rewrite the STL files in meshes/.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import scipy.ndimage as ndi
+
+from .mesh import Mesh, MeshError, boundary_faces, boxes_to_stl, face_centroids_normals, mesh_from_stl, with_sets
+from .model import Model, Pad, Params, build_model, make_params
+
+MESH_DIR = Path(__file__).resolve().parent.parent / "meshes"
+
+
+@dataclass(frozen=True)
+class StripGeometry:
+    """Printed TPU 95A strip with a sensor slit (the slit and the sensor's own stiffness are
+    neglected: the sensor lies on the neutral mid-plane). Lengths [m]."""
+
+    length: float = 0.120
+    width: float = 0.010
+    thickness: float = 0.002
+    sensor_length: float = 0.080
+    n_sensor_points: int = 8
+    n_markers: int = 11
+    n_pads: int = 6
+    pad_radius: float = 0.002
+
+
+@dataclass(frozen=True)
+class FingerGeometry:
+    """PneuNet-style finger: a solid base layer (with the steel constraint layer on its
+    bottom face, the sensor along it) carrying `n_chambers` hollow blocks separated by gaps.
+    Pressure bulges the thin end walls of neighbouring blocks against each other, which
+    lengthens the top and curls the finger towards its base (-z). Lengths [m]."""
+
+    length: float = 0.085
+    width: float = 0.016
+    base_thickness: float = 0.003
+    height: float = 0.017
+    n_chambers: int = 5
+    gap: float = 0.002
+    end_wall: float = 0.001
+    side_wall: float = 0.0015
+    roof: float = 0.0015
+    sensor_length: float = 0.080
+    n_sensor_points: int = 8
+    layer_EA: float = 200e9 * 0.2e-3 * 8e-3  # spring steel 0.2 x 8 mm [N]
+    pad_radius: float = 0.003
+    pad_positions: tuple = (0.020, 0.0425, 0.065, 0.080)
+
+
+STRIP_MATERIAL = dict(E=30e6, nu=0.45, density=1200.0)   # TPU 95A, anchors.md range 24-247 MPa
+FINGER_MATERIAL = dict(E=1.37e6, nu=0.45, density=1100.0)  # the paper's identified E
+
+
+# ---------------------------------------------------------------- STL writers
+
+
+def write_strip_stl(g: StripGeometry = StripGeometry(), path: Path | None = None) -> Path:
+    path = Path(path or MESH_DIR / "strip.stl")
+    boxes_to_stl([0, g.length], [0, g.width], [0, g.thickness], np.ones((1, 1, 1), bool), path)
+    return path
+
+
+def _finger_occupancy(g: FingerGeometry):
+    block = (g.length - (g.n_chambers - 1) * g.gap) / g.n_chambers
+    starts = np.arange(g.n_chambers) * (block + g.gap)
+    xs = np.unique(np.round(np.concatenate([starts, starts + g.end_wall, starts + block - g.end_wall,
+                                            starts + block]), 12))
+    ys = np.array([0, g.side_wall, g.width - g.side_wall, g.width])
+    zs = np.array([0, g.base_thickness, g.height - g.roof, g.height])
+    xc, yc, zc = [0.5 * (a[1:] + a[:-1]) for a in (xs, ys, zs)]
+    X, Y, Z = np.meshgrid(xc, yc, zc, indexing="ij")
+    rel = X[..., None] - starts
+    in_block = ((rel > 0) & (rel < block)).any(-1)
+    in_cavity_x = ((rel > g.end_wall) & (rel < block - g.end_wall)).any(-1)
+    cavity = in_cavity_x & (Y > g.side_wall) & (Y < g.width - g.side_wall) & (Z > g.base_thickness) & (Z < g.height - g.roof)
+    solid = (Z < g.base_thickness) | (in_block & ~cavity)
+    return xs, ys, zs, solid
+
+
+def write_finger_stl(g: FingerGeometry = FingerGeometry(), path: Path | None = None) -> Path:
+    path = Path(path or MESH_DIR / "finger.stl")
+    xs, ys, zs, solid = _finger_occupancy(g)
+    boxes_to_stl(xs, ys, zs, solid, path)
+    return path
+
+
+# ---------------------------------------------------------------- named sets
+
+
+def _nodes_on(mesh: Mesh, axis: int, value: float, tol: float = 1e-9) -> np.ndarray:
+    return np.flatnonzero(np.abs(mesh.nodes[:, axis] - value) < tol)
+
+
+def _chamber_faces(mesh: Mesh, lines, solid) -> np.ndarray:
+    """Boundary faces bordering an enclosed void (a void component of the grid that does not
+    touch the bounding box), oriented with normals out of the cavity."""
+    labels, n = ndi.label(~solid)
+    outside = set(np.unique(np.concatenate([labels[0].ravel(), labels[-1].ravel(), labels[:, 0].ravel(),
+                                            labels[:, -1].ravel(), labels[:, :, 0].ravel(),
+                                            labels[:, :, -1].ravel()])))
+    cavity = np.isin(labels, [k for k in range(1, n + 1) if k not in outside])
+    faces = boundary_faces(mesh)
+    cen, nrm, _ = face_centroids_normals(mesh.nodes, faces)
+    probe = cen + 1e-7 * nrm  # just across the face, inside the neighbouring cell
+    idx = [np.clip(np.searchsorted(l, probe[:, a]) - 1, 0, len(l) - 2) for a, l in enumerate(lines)]
+    inside_box = np.all([(probe[:, a] > l[0]) & (probe[:, a] < l[-1]) for a, l in enumerate(lines)], axis=0)
+    on_cavity = inside_box & cavity[idx[0], idx[1], idx[2]]
+    return faces[on_cavity][:, [0, 2, 1, 5, 4, 3]]  # flip: normals out of the cavity
+
+
+def strip_mesh(max_cell=(0.010, 0.005, 0.002), element="TET10", g: StripGeometry = StripGeometry(),
+               stl: Path | None = None) -> Mesh:
+    """Mesh the strip STL (written if absent) with named sets: clamped (x = 0), sensor points on
+    the mid-plane (orientation effectors), markers on the narrow side y = 0 (first 8 over the
+    sensor, last at the tip)."""
+    stl = Path(stl or MESH_DIR / "strip.stl")
+    if not stl.exists():
+        write_strip_stl(g, stl)
+    mesh, _, _ = mesh_from_stl(stl, max_cell, element, name="strip")
+    xs = g.sensor_length * np.arange(1, g.n_sensor_points + 1) / g.n_sensor_points
+    sensor = np.stack([xs, np.full_like(xs, g.width / 2), np.full_like(xs, g.thickness / 2)], 1)
+    n_cov = g.n_sensor_points
+    xm = np.concatenate([xs, np.linspace(g.sensor_length, g.length, g.n_markers - n_cov + 1)[1:]])
+    markers = np.stack([xm, np.zeros_like(xm), np.full_like(xm, g.thickness / 2)], 1)
+    return with_sets(mesh, node_sets={"clamped": _nodes_on(mesh, 0, 0.0)},
+                     point_sets={"sensor": sensor, "markers": markers, "tip": markers[-1:]})
+
+
+def strip_pads(g: StripGeometry = StripGeometry()) -> tuple:
+    """The paper's six uniformly spaced forces, as pads on the top face pushing along -z."""
+    xs = g.length * np.arange(1, g.n_pads + 1) / g.n_pads - g.pad_radius
+    return tuple(Pad(f"f{k}", (x, g.width / 2, g.thickness), (0.0, 0.0, 1.0), g.pad_radius)
+                 for k, x in enumerate(xs))
+
+
+def finger_mesh(max_cell=(0.004, 0.0033, 0.0065), element="TET10", g: FingerGeometry = FingerGeometry(),
+                stl: Path | None = None) -> Mesh:
+    """Mesh the finger STL with named sets: clamped (x = 0), chamber faces, the constraint
+    layer (bottom nodes on the mid-width line, ordered along x), sensor points on it,
+    markers on the side y = 0 at mid-base height (last at the tip)."""
+    stl = Path(stl or MESH_DIR / "finger.stl")
+    if not stl.exists():
+        write_finger_stl(g, stl)
+    mesh, lines, solid = mesh_from_stl(stl, max_cell, element, name="finger")
+    bottom = _nodes_on(mesh, 2, 0.0)
+    y_line = mesh.nodes[bottom, 1][np.argmin(np.abs(mesh.nodes[bottom, 1] - g.width / 2))]
+    layer = bottom[np.abs(mesh.nodes[bottom, 1] - y_line) < 1e-9]
+    layer = layer[np.argsort(mesh.nodes[layer, 0])]
+    if layer.size < 2:
+        raise MeshError("finger mesh: no node line for the constraint layer")
+    xs = g.sensor_length * np.arange(1, g.n_sensor_points + 1) / g.n_sensor_points
+    sensor = np.stack([xs, np.full_like(xs, y_line), np.zeros_like(xs)], 1)
+    xm = np.concatenate([xs, [g.length]])
+    markers = np.stack([xm, np.zeros_like(xm), np.full_like(xm, g.base_thickness / 2)], 1)
+    chamber = _chamber_faces(mesh, lines, solid)
+    return with_sets(mesh, node_sets={"clamped": _nodes_on(mesh, 0, 0.0), "constraint_layer": layer},
+                     face_sets={"chamber": chamber},
+                     point_sets={"sensor": sensor, "markers": markers, "tip": markers[-1:]})
+
+
+def finger_pads(g: FingerGeometry = FingerGeometry()) -> tuple:
+    """Contact pads on the bottom (constraint-layer) face where the arm pushes along +z."""
+    return tuple(Pad(f"x{int(round(x * 1e3))}mm", (x, g.width / 2, 0.0), (0.0, 0.0, -1.0), g.pad_radius)
+                 for x in g.pad_positions)
+
+
+def strip_model(material="neo_hookean", max_cell=(0.010, 0.005, 0.002), element="TET10",
+                g: StripGeometry = StripGeometry()) -> Model:
+    return build_model(strip_mesh(max_cell, element, g), material, pads=strip_pads(g))
+
+
+def finger_model(material="neo_hookean", max_cell=(0.004, 0.0033, 0.0065), element="TET10",
+                 g: FingerGeometry = FingerGeometry()) -> Model:
+    return build_model(finger_mesh(max_cell, element, g), material, pads=finger_pads(g), constraint_EA=g.layer_EA)
+
+
+def strip_nominal_force(g: StripGeometry = StripGeometry(), E=STRIP_MATERIAL["E"], deflection=0.2) -> float:
+    """Tip force [N] that deflects a linear Euler-Bernoulli strip by `deflection` x length."""
+    I = g.width * g.thickness ** 3 / 12
+    return 3 * E * I * deflection * g.length / g.length ** 3
+
+
+def nominal_params(model: Model, device: str) -> Params:
+    """DESIGN.md's nominal loads: strip, a tip force for ~20 % tip deflection (linear beam
+    estimate, on the last pad); finger, 1.8 kPa plus 5 N at mid-length."""
+    if device == "strip":
+        f = np.zeros(len(model.static.pad_names))
+        f[-1] = strip_nominal_force()
+        return make_params(model, forces=f, **STRIP_MATERIAL)
+    if device == "finger":
+        f = np.zeros(len(model.static.pad_names))
+        f[model.static.pad_names.index("x42mm")] = 5.0
+        return make_params(model, pressure=1800.0, forces=f, **FINGER_MATERIAL)
+    raise ValueError(f"unknown device {device!r}; 'strip' or 'finger'")
+
+
+if __name__ == "__main__":
+    print(write_strip_stl(), write_finger_stl())

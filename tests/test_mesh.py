@@ -1,0 +1,95 @@
+"""Mesh generation from STL, named sets and the checks' error messages."""
+import numpy as np
+import pytest
+
+import fem_jax as fj
+from fem_jax import devices as dv
+from fem_jax.mesh import MeshError, boxes_to_stl, check_closed, mesh_from_stl
+from fem_jax.element import barycentric_gradients
+
+
+def _volume(mesh):
+    return barycentric_gradients(mesh.nodes[mesh.cells[:, :4]])[1].sum()
+
+
+def test_strip_stl_mesh_volume_and_sets(tmp_path):
+    g = dv.StripGeometry()
+    path = dv.write_strip_stl(g, tmp_path / "strip.stl")
+    mesh = dv.strip_mesh(stl=path)
+    assert np.isclose(_volume(mesh), g.length * g.width * g.thickness, rtol=1e-9)
+    q = fj.check_mesh(mesh)
+    assert q["min_scaled_volume"] > 0.01
+    assert np.allclose(mesh.nodes[mesh.node_sets["clamped"], 0], 0.0)
+    assert len(mesh.point_sets["markers"]) == 11 and (mesh.point_sets["markers"][:8, 0] <= g.sensor_length + 1e-12).all()
+
+
+def test_finger_chamber_is_closed_and_has_the_cavity_volume(tmp_path):
+    g = dv.FingerGeometry()
+    mesh = dv.finger_mesh(max_cell=(0.009, 0.007, 0.007), stl=dv.write_finger_stl(g, tmp_path / "f.stl"))
+    check_closed(mesh.face_sets["chamber"], "chamber")
+    model = fj.build_model(mesh, "linear", constraint_EA=g.layer_EA)
+    block = (g.length - (g.n_chambers - 1) * g.gap) / g.n_chambers
+    cavity = (block - 2 * g.end_wall) * (g.width - 2 * g.side_wall) * (g.height - g.roof - g.base_thickness)
+    assert np.isclose(float(model.chamber_v0), g.n_chambers * cavity, rtol=1e-9)  # normals out of the cavity
+    xs, ys, zs, solid = dv._finger_occupancy(g)
+    cell_vol = np.einsum("i,j,k->ijk", np.diff(xs), np.diff(ys), np.diff(zs))
+    assert np.isclose(_volume(mesh), cell_vol[solid].sum(), rtol=1e-9)
+    layer = mesh.nodes[mesh.node_sets["constraint_layer"]]
+    assert np.all(np.diff(layer[:, 0]) > 0) and np.allclose(layer[:, 2], 0.0)
+
+
+def test_inverted_element_is_reported():
+    mesh = fj.box_mesh((1.0, 1.0, 1.0), (1, 1, 1), "TET4")
+    cells = mesh.cells.copy()
+    cells[0, [1, 2]] = cells[0, [2, 1]]
+    with pytest.raises(MeshError, match="inverted"):
+        fj.check_mesh(fj.Mesh(mesh.nodes, cells, "TET4"))
+
+
+def test_degenerate_element_is_reported():
+    mesh = fj.box_mesh((1.0, 1.0, 1.0), (1, 1, 1), "TET4")
+    nodes = mesh.nodes.copy()
+    c = mesh.cells[0]
+    nodes[c[3]] = nodes[c[0]] + 0.5 * (nodes[c[1]] - nodes[c[0]]) + 0.5 * (nodes[c[2]] - nodes[c[0]])
+    with pytest.raises(MeshError, match="degenerate|inverted"):
+        fj.check_mesh(fj.Mesh(nodes, mesh.cells, "TET4"))
+
+
+def test_unreferenced_node_is_reported():
+    mesh = fj.box_mesh((1.0, 1.0, 1.0), (1, 1, 1), "TET4")
+    with pytest.raises(MeshError, match="unreferenced"):
+        fj.check_mesh(fj.Mesh(np.vstack([mesh.nodes, [[5.0, 5.0, 5.0]]]), mesh.cells, "TET4"))
+
+
+def test_open_chamber_is_reported():
+    mesh = fj.box_mesh((1.0, 1.0, 1.0), (2, 2, 2), "TET10")
+    faces = fj.boundary_faces(mesh)
+    with pytest.raises(MeshError, match="not closed"):
+        fj.check_mesh(fj.with_sets(mesh, face_sets={"chamber": faces[1:]}))
+    fj.check_mesh(fj.with_sets(mesh, face_sets={"chamber": faces}))  # the whole boundary is closed
+
+
+def test_point_outside_is_reported_by_set_name():
+    mesh = fj.with_sets(fj.box_mesh((1.0, 1.0, 1.0), (1, 1, 1)), point_sets={"markers": [[0.5, 0.5, 0.5], [0.5, 0.5, 1.2]]})
+    with pytest.raises(MeshError, match="point 1 of set 'markers'"):
+        fj.check_mesh(mesh)
+
+
+def test_open_stl_is_rejected(tmp_path):
+    import trimesh
+    box = trimesh.creation.box((1, 1, 1))
+    box.update_faces(np.arange(len(box.faces) - 1))
+    box.export(tmp_path / "open.stl")
+    with pytest.raises(MeshError, match="not watertight"):
+        mesh_from_stl(tmp_path / "open.stl", (0.5, 0.5, 0.5))
+
+
+def test_embedding_reproduces_quadratic_fields():
+    # TET10 shape functions interpolate any quadratic field exactly, so embedded positions of
+    # a quadratically deformed mesh are exact
+    mesh = fj.box_mesh((2.0, 1.0, 1.0), (2, 1, 1), "TET10")
+    pts = np.random.default_rng(0).uniform([0, 0, 0], [2, 1, 1], (15, 3))
+    emb = fj.embed_points(mesh, pts)
+    field = lambda X: np.stack([X[:, 0] ** 2, X[:, 0] * X[:, 1], X[:, 2] ** 2 - X[:, 1]], 1)
+    interp = np.einsum("ka,kai->ki", emb.N, field(mesh.nodes)[mesh.cells[emb.element]])
+    np.testing.assert_allclose(interp, field(pts), atol=1e-12)
