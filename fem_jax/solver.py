@@ -176,6 +176,10 @@ _solve.defvjp(_solve_fwd, _solve_bwd)
 
 
 @partial(jax.jit, static_argnames=("options",))
+def _equilibrium_jit(model, params, u0, options):
+    return _solve(model, params, jax.lax.stop_gradient(u0), options)
+
+
 def equilibrium(model: Model, params: Params, u0: jax.Array | None = None,
                 options: NewtonOptions = NewtonOptions()) -> EquilibriumResult:
     """Static equilibrium u* with r(u*; params) = 0, differentiable in params (implicitly).
@@ -185,9 +189,12 @@ def equilibrium(model: Model, params: Params, u0: jax.Array | None = None,
     EquilibriumResult; when `converged` is False, `u` is the last converged load step's
     state (load_factor < 1), never an unconverged iterate.
     """
-    if u0 is None:
-        u0 = jnp.zeros(model.static.n_free, dtype=params.E.dtype)
-    return _solve(model, params, jax.lax.stop_gradient(u0), options)
+    # canonical float leaves: a Python float (weakly typed) and an array of the same value
+    # must not compile twice
+    dtype = jnp.result_type(float)
+    params = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype=dtype), params)
+    u0 = jnp.zeros(model.static.n_free, dtype) if u0 is None else jnp.asarray(u0, dtype)
+    return _equilibrium_jit(model, params, u0, options)
 
 
 def solve_full(model: Model, params: Params, **kw):

@@ -8,7 +8,7 @@ from scipy.integrate import solve_bvp
 import fem_jax as fj
 from fem_jax import devices as dv
 
-TIGHT = fj.NewtonOptions(rtol=1e-12, stall_rtol=1e-7)
+TIGHT = fj.NewtonOptions(rtol=1e-13, stall_rtol=1e-7)
 
 
 @pytest.fixture(scope="module")
@@ -38,10 +38,16 @@ def _check_gradients(model, params, loss_of_u, leaves, rel=1e-5, seed=0):
     for name in leaves:
         x = np.asarray(getattr(params, name), float)
         direction = rng.standard_normal(x.shape) if x.ndim else np.array(1.0)
-        h = 1e-4 * max(np.abs(x).max(), 1e-3 if name != "E" else 1.0)
-        plus = params._replace(**{name: jnp.asarray(x + h * direction)})
-        minus = params._replace(**{name: jnp.asarray(x - h * direction)})
-        fd = (loss(plus)[0] - loss(minus)[0]) / (2 * h)
+        # relative step 1e-3 (well above the solver's round-off floor) with one Richardson
+        # extrapolation, which removes the O(h^2) truncation error of the central difference
+        h = 1e-3 * max(np.abs(x).max(), 1e-3)
+
+        def central(step):
+            plus = params._replace(**{name: jnp.asarray(x + step * direction)})
+            minus = params._replace(**{name: jnp.asarray(x - step * direction)})
+            return float((loss(plus)[0] - loss(minus)[0]) / (2 * step))
+
+        fd = (4 * central(h / 2) - central(h)) / 3
         ad = float(np.sum(np.asarray(getattr(grads, name)) * direction))
         assert abs(ad - fd) <= rel * abs(fd) + 1e-14, (name, ad, fd)
 
@@ -74,11 +80,11 @@ def test_finger_gradients_match_central_differences(small_finger):
 def test_no_recompilation_when_parameters_change(strip):
     p = fj.make_params(strip, E=30e6, forces=np.r_[np.zeros(5), 1e-3])
     fj.equilibrium(strip, p)
-    size = fj.equilibrium._cache_size()
+    size = fj.solver._equilibrium_jit._cache_size()
     for E, nu, f in [(20e6, 0.4, 2e-3), (45e6, 0.3, -1e-3)]:
         res = fj.equilibrium(strip, p._replace(E=jnp.asarray(E), nu=jnp.asarray(nu), forces=p.forces.at[-1].set(f)))
         assert bool(res.converged)
-    assert fj.equilibrium._cache_size() == size
+    assert fj.solver._equilibrium_jit._cache_size() == size
 
 
 def test_rigid_motion_gives_zero_internal_force(strip):
@@ -153,6 +159,9 @@ def test_large_deflection_cantilever_matches_elastica(material):
 def test_constraint_layer_keeps_its_length(small_finger):
     p = fj.make_params(small_finger, E=1.37e6, pressure=1800.0, forces=[2.0])
     res, U = fj.solve_full(small_finger, p)
+    assert bool(res.converged)
+    assert float(fj.constraint_length_error(small_finger, U)) < 1e-3
+    res, U = fj.solve_full(small_finger, p._replace(forces=jnp.zeros(1)))
     assert bool(res.converged)
     assert float(fj.constraint_length_error(small_finger, U)) < 1e-3
     # the roof above the chambers does stretch: the layer is what holds the length

@@ -7,8 +7,9 @@
 # and petsc4py at import time, so they are listed here explicitly.
 #
 # Idempotent: apt packages are installed only when missing, the venv is reused,
-# and pip skips what is already satisfied (the slow PETSc build, ~6+ min on 2
-# cores, happens only on the first run).
+# pip skips what is already satisfied, and the slow PETSc + petsc4py source
+# build (~10 min on 2 cores) is skipped once petsc4py imports.  To change the
+# PETSc version, delete the venv first.
 #
 # Usage: bash experiments/jaxfem/setup_env.sh     (from anywhere)
 set -euo pipefail
@@ -52,9 +53,12 @@ fi
 PIP=("$VENV/bin/python" -m pip)
 "${PIP[@]}" install -q --upgrade pip setuptools wheel
 
-# --- pure-python / wheel deps ------------------------------------------------
-log "installing jax, scipy, basix, gmsh, meshio, pyfiglet"
-"${PIP[@]}" install -q "$JAX_SPEC" scipy numpy fenics-basix gmsh meshio pyfiglet
+# --- binary-wheel deps ---------------------------------------------------------
+# Pinned to the set this script was verified with (jax-fem itself pins none).
+WHEEL_DEPS=("$JAX_SPEC" numpy==2.4.6 scipy==1.17.1 fenics-basix==0.11.0
+            gmsh==4.15.2 meshio==5.3.5 pyfiglet==1.0.4)
+log "installing ${WHEEL_DEPS[*]}"
+"${PIP[@]}" install -q "${WHEEL_DEPS[@]}"
 
 # --- PETSc + petsc4py (source build) ----------------------------------------
 # jax_fem.solver does `from petsc4py import PETSc` unconditionally, even though
@@ -64,10 +68,9 @@ log "installing jax, scipy, basix, gmsh, meshio, pyfiglet"
 if "$VENV/bin/python" -c "import petsc4py.PETSc" 2>/dev/null; then
   log "petsc4py already importable"
 else
-  LIBDIR=$(dirname "$(find /usr/lib /usr/lib64 -name 'liblapack.so' 2>/dev/null | head -1)")
-  BLAS=$(find /usr/lib /usr/lib64 -name 'libblas.so' 2>/dev/null | head -1)
-  LAPACK="$LIBDIR/liblapack.so"
-  [ -f "$BLAS" ] && [ -f "$LAPACK" ] || { echo "BLAS/LAPACK not found" >&2; exit 1; }
+  LIBDIR="/usr/lib/$(gcc -print-multiarch 2>/dev/null || echo x86_64-linux-gnu)"
+  LAPACK="$LIBDIR/liblapack.so"; BLAS="$LIBDIR/libblas.so"
+  [ -e "$BLAS" ] && [ -e "$LAPACK" ] || { echo "BLAS/LAPACK not found in $LIBDIR" >&2; exit 1; }
   opts="--with-blaslapack-lib=[$LAPACK,$BLAS] --with-fc=0"
   command -v mpicc >/dev/null || opts="$opts --with-mpi=0"
   export PETSC_CONFIGURE_OPTIONS="${PETSC_CONFIGURE_OPTIONS:-$opts}"
@@ -95,7 +98,6 @@ log "import check"
 import contextlib, io, importlib.metadata as md
 with contextlib.redirect_stdout(io.StringIO()):   # jax_fem prints a banner
     import jax_fem.solver, jax_fem.problem, jax_fem.generate_mesh  # noqa: F401
-import jax
 for p in ("jax-fem", "jax", "jaxlib", "scipy", "numpy", "fenics-basix",
           "gmsh", "meshio", "petsc4py", "petsc"):
     try:

@@ -235,7 +235,8 @@ def main():
     ap.add_argument("--load-steps", type=int, default=1,
                     help="initial number of load increments (adapted on divergence)")
     ap.add_argument("--easy-iters", type=int, default=5,
-                    help="double the increment after a step converging in this many iterations")
+                    help="double the increment after a step converging in at most this many "
+                         "iterations (0: never grow, i.e. fixed steps unless cut back)")
     ap.add_argument("--min-increment", type=float, default=1e-4,
                     help="give up once the load increment shrinks below this fraction")
     ap.add_argument("--no-grad", action="store_true", help="skip the adjoint gradient timing")
