@@ -55,7 +55,10 @@ class FingerGeometry:
     roof: float = 0.0015
     sensor_length: float = 0.080
     n_sensor_points: int = 8
-    layer_EA: float = 200e9 * 0.2e-3 * 8e-3  # spring steel 0.2 x 8 mm [N]
+    # penalty axial stiffness of the layer [N]: a real 0.2 x 8 mm steel strip has EA = 3.2e5 N,
+    # which conditions Newton badly for nothing; 2e4 N keeps the length error T / EA under
+    # 0.1 % for layer tensions up to 20 N (reported by the main job and tested)
+    layer_EA: float = 2e4
     pad_radius: float = 0.003
     pad_positions: tuple = (0.020, 0.0425, 0.065, 0.080)
 
