@@ -5,7 +5,8 @@
 Writes <out>/strip.vtu and <out>/finger.vtu (displacement and stress, for ParaView), a PNG
 of the deformed shapes (side view, x-z plane) and <out>/solve_devices.json with the tip
 displacements, Newton iterations and convergence flags. Nominal loads (DESIGN.md): the
-strip's tip force for ~20 % tip deflection; the finger at 1.8 kPa, pressure alone and with
+strip's tip force for ~20 % tip deflection; the finger at its nominal pressure (DESIGN.md's 1.8 kPa x
+devices.FINGER_PRESSURE_SCALE), alone and with
 5 N at mid-length.
 """
 from __future__ import annotations
@@ -53,7 +54,7 @@ def main(argv=None):
         params = dv.nominal_params(model, device)
         loads = [("nominal", params)]
         if device == "finger":
-            loads = [("1.8 kPa", params._replace(forces=jnp.zeros_like(params.forces)))] + loads
+            loads = [(f"{float(params.pressure) / 1e3:g} kPa", params._replace(forces=jnp.zeros_like(params.forces)))] + loads
         X = np.asarray(model.nodes)
         ax.scatter(1e3 * X[:, 0], 1e3 * X[:, 2], s=2, c="0.75", label="undeformed")
         for (label, p), colour in zip(loads, ["tab:blue", "tab:red"]):

@@ -39,20 +39,26 @@ class StripGeometry:
 
 @dataclass(frozen=True)
 class FingerGeometry:
-    """PneuNet-style finger: a solid base layer (with the steel constraint layer on its
-    bottom face, the sensor along it) carrying `n_chambers` hollow blocks separated by gaps.
-    Pressure bulges the thin end walls of neighbouring blocks against each other, which
-    lengthens the top and curls the finger towards its base (-z). Lengths [m]."""
+    """Pneumatic finger: a closed box with one thin-walled chamber over a solid base layer; the
+    steel constraint layer lies on the base's bottom face (z = 0), the sensor along it.
+    Pressure stretches the chamber's roof and side walls while the layer keeps the bottom at
+    its length, so the finger curls towards its base side (-z); the arm pushes the bottom face
+    along +z. Lengths [m].
+
+    Sizing (meshes/README.md): the cross-section is chosen so 5 N at mid-length bends the
+    finger by ~10 mm at the tip (a stiff, Festo-like finger, as the paper says). Any finger
+    stiff enough for that moves < 1 mm at 1.8 kPa, because the pressure moment p A_c h_c is
+    ~2 % of the contact moment (and a thin wall's hoop stress shortens it by Poisson
+    contraction); so DESIGN.md's pressures are multiplied by FINGER_PRESSURE_SCALE.
+    """
 
     length: float = 0.085
-    width: float = 0.016
+    width: float = 0.020
+    height: float = 0.024
     base_thickness: float = 0.003
-    height: float = 0.017
-    n_chambers: int = 5
-    gap: float = 0.002
-    end_wall: float = 0.001
-    side_wall: float = 0.0015
-    roof: float = 0.0015
+    side_wall: float = 0.0012
+    roof: float = 0.0012
+    end_wall: float = 0.002
     sensor_length: float = 0.080
     n_sensor_points: int = 8
     # penalty axial stiffness of the layer [N]: a real 0.2 x 8 mm steel strip has EA = 3.2e5 N,
@@ -65,6 +71,11 @@ class FingerGeometry:
 
 STRIP_MATERIAL = dict(E=30e6, nu=0.45, density=1200.0)   # TPU 95A, anchors.md range 24-247 MPa
 FINGER_MATERIAL = dict(E=1.37e6, nu=0.45, density=1100.0)  # the paper's identified E
+# DESIGN.md's finger pressures (0-1.8 kPa; sweeps 0-2 kPa; 1.5 and 1.2 kPa) times this factor
+# [-]: at 1.8 kPa a finger stiff enough to take 5 N at mid-length moves its tip < 0.3 mm,
+# marker-noise level (meshes/README.md); at 18 kPa the default finger moves it ~3 mm
+FINGER_PRESSURE_SCALE = 10.0
+FINGER_NOMINAL_PRESSURE = 1.8e3 * FINGER_PRESSURE_SCALE  # [Pa]
 
 
 # ---------------------------------------------------------------- STL writers
@@ -77,19 +88,11 @@ def write_strip_stl(g: StripGeometry = StripGeometry(), path: Path | None = None
 
 
 def _finger_occupancy(g: FingerGeometry):
-    block = (g.length - (g.n_chambers - 1) * g.gap) / g.n_chambers
-    starts = np.arange(g.n_chambers) * (block + g.gap)
-    xs = np.unique(np.round(np.concatenate([starts, starts + g.end_wall, starts + block - g.end_wall,
-                                            starts + block]), 12))
+    xs = np.array([0, g.end_wall, g.length - g.end_wall, g.length])
     ys = np.array([0, g.side_wall, g.width - g.side_wall, g.width])
     zs = np.array([0, g.base_thickness, g.height - g.roof, g.height])
-    xc, yc, zc = [0.5 * (a[1:] + a[:-1]) for a in (xs, ys, zs)]
-    X, Y, Z = np.meshgrid(xc, yc, zc, indexing="ij")
-    rel = X[..., None] - starts
-    in_block = ((rel > 0) & (rel < block)).any(-1)
-    in_cavity_x = ((rel > g.end_wall) & (rel < block - g.end_wall)).any(-1)
-    cavity = in_cavity_x & (Y > g.side_wall) & (Y < g.width - g.side_wall) & (Z > g.base_thickness) & (Z < g.height - g.roof)
-    solid = (Z < g.base_thickness) | (in_block & ~cavity)
+    solid = np.ones((3, 3, 3), bool)
+    solid[1, 1, 1] = False  # the chamber
     return xs, ys, zs, solid
 
 
@@ -198,7 +201,7 @@ def strip_nominal_force(g: StripGeometry = StripGeometry(), E=STRIP_MATERIAL["E"
 
 def nominal_params(model: Model, device: str) -> Params:
     """DESIGN.md's nominal loads: strip, a tip force for ~20 % tip deflection (linear beam
-    estimate, on the last pad); finger, 1.8 kPa plus 5 N at mid-length."""
+    estimate, on the last pad); finger, 1.8 kPa (x FINGER_PRESSURE_SCALE) plus 5 N at mid-length."""
     if device == "strip":
         f = np.zeros(len(model.static.pad_names))
         f[-1] = strip_nominal_force()
@@ -206,7 +209,7 @@ def nominal_params(model: Model, device: str) -> Params:
     if device == "finger":
         f = np.zeros(len(model.static.pad_names))
         f[model.static.pad_names.index("x42mm")] = 5.0
-        return make_params(model, pressure=1800.0, forces=f, **FINGER_MATERIAL)
+        return make_params(model, pressure=FINGER_NOMINAL_PRESSURE, forces=f, **FINGER_MATERIAL)
     raise ValueError(f"unknown device {device!r}; 'strip' or 'finger'")
 
 

@@ -1,13 +1,27 @@
 """Linear solves with the tangent operator, swappable by name.
 
-Measured here (DESIGN.md and experiments/bench_linsolve.py): a sparse direct factorisation on
-the host beats dense and Jacobi-CG solves in JAX by 50-5,000x at these sizes, so the default
-is SciPy's SuperLU called through `jax.pure_callback` (about 60 us per round trip). SuperLU
-is a general LU with partial pivoting: it handles what constraints and follower loads can make
-of the matrix (indefinite, unsymmetric). "dense" is a JAX-native LU, kept as a reference for
-tests and for accelerators.
+The tangent K is the Hessian of the total potential energy, so it is symmetric; it can be
+indefinite (follower pressure, a load step beyond a limit point; an exact-constraint KKT
+system would be too). Measured on this 2-core CPU (experiments/bench_fem.py, README):
+
+    backend                           strip 1,080 DOFs   finger 4,887 DOFs
+    MKL PARDISO, symmetric indefinite     0.8 ms             12 ms      (numeric factorisation;
+                                                                         ordering once per mesh)
+    SciPy SuperLU (MMD on A^T + A)        5 ms              140 ms
+    dense LU in JAX / Jacobi-CG           50-5,000x slower than a sparse direct solve (DESIGN.md)
+
+so the default, "pardiso", is MKL PARDISO (through pypardiso's ctypes binding) with a
+Bunch-Kaufman LDL^T factorisation: the fill-reducing ordering and symbolic analysis are done
+once per model and kept; each call is a numeric factorisation plus the back-solves (with two
+steps of iterative refinement). "superlu" (general LU with partial pivoting) is the fallback
+where MKL is not available (non-x86 machines); "dense" is a JAX-native LU for tests and
+accelerators. Host solvers run through `jax.pure_callback` (about 60 us per round trip).
+A right-hand side may be a matrix (n, k): one factorisation serves all k columns.
 """
 from __future__ import annotations
+
+import threading
+import weakref
 
 import jax
 import jax.numpy as jnp
@@ -17,7 +31,13 @@ import scipy.sparse.linalg as spla
 
 from .model import ModelStatic
 
-LINEAR_SOLVERS = ("superlu", "dense")
+try:  # MKL exists for x86-64 only
+    import pypardiso
+except (ImportError, OSError):  # pragma: no cover - depends on the platform
+    pypardiso = None
+
+LINEAR_SOLVERS = ("pardiso", "superlu", "dense")
+DEFAULT_SOLVER = "pardiso" if pypardiso is not None else "superlu"
 
 
 def csc_matrix(static: ModelStatic, data: np.ndarray) -> sp.csc_matrix:
@@ -33,14 +53,68 @@ def superlu_factor(static: ModelStatic, data: np.ndarray):
                      diag_pivot_thresh=0.1, options=dict(SymmetricMode=True))
 
 
-def _host_superlu(static: ModelStatic, transpose: bool):
+class _Pardiso:
+    """PARDISO state for one model: the upper triangle of K in CSR (read off the symmetric
+    CSC pattern: column c of K is row c of K^T = K), the ordering from the first call."""
+
+    def __init__(self, static: ModelStatic):
+        n = static.n_free
+        cols = np.repeat(np.arange(n), np.diff(static.indptr))
+        self.keep = static.indices >= cols  # as CSR row c, column indices[k] >= c: upper triangle
+        self.indptr = np.concatenate([[0], np.cumsum(np.bincount(cols[self.keep], minlength=n))])
+        self.indices = static.indices[self.keep]
+        self.solver = pypardiso.PyPardisoSolver(mtype=-2)
+        # MKL's 1-based iparm(i); every input iparm not set here is 0
+        self.solver.set_iparm(1, 1)   # use the values below, not MKL's defaults
+        self.solver.set_iparm(2, 2)   # nested-dissection (METIS) ordering
+        self.solver.set_iparm(8, 0)   # refinement only after perturbed pivots (MKL: then two steps)
+        self.solver.set_iparm(10, 8)  # pivot perturbation 1e-8 (symmetric indefinite default)
+        self.solver.set_iparm(21, 1)  # Bunch-Kaufman 1x1 and 2x2 pivots (indefinite K)
+        self.analysed = False
+        self.lock = threading.Lock()  # PARDISO's handle is not re-entrant
+
+    def _call(self, A, phase, b):
+        self.solver.set_phase(phase)
+        return self.solver._call_pardiso(A, b)  # pypardiso's raw phase interface
+
+    def solve(self, data: np.ndarray, rhs: np.ndarray) -> np.ndarray:
+        n = len(self.indptr) - 1
+        A = sp.csr_matrix((np.ascontiguousarray(data[self.keep], dtype=np.float64), self.indices, self.indptr),
+                          shape=(n, n))
+        b = np.asfortranarray(rhs.reshape(n, -1), dtype=np.float64)
+        with self.lock:
+            if not self.analysed:
+                self.solver._check_A(A)  # sorts indices, sets CSR mode
+                self._call(A, 11, b)
+                self.analysed = True
+            self._call(A, 22, b)
+            x = self._call(A, 33, b)
+        return x.reshape(rhs.shape)
+
+
+_PARDISO: "weakref.WeakKeyDictionary[ModelStatic, _Pardiso]" = weakref.WeakKeyDictionary()
+
+
+def _pardiso_for(static: ModelStatic) -> _Pardiso:
+    """The model's PARDISO state (ModelStatic hashes by identity, like jit's cache)."""
+    if static not in _PARDISO:
+        _PARDISO[static] = _Pardiso(static)
+    return _PARDISO[static]
+
+
+def _host_solver(static: ModelStatic, method: str, transpose: bool):
     def solve(data, rhs):
         data, rhs = np.asarray(data), np.asarray(rhs)
+        if not (np.all(np.isfinite(data)) and np.all(np.isfinite(rhs))):
+            return np.full_like(rhs, np.nan)  # PARDISO can crash the process on NaN input
         try:
-            x = superlu_factor(static, data).solve(rhs, trans="T" if transpose else "N")
-        except RuntimeError:  # exactly singular: report NaN, Newton treats it as a failed step
-            x = np.full_like(rhs, np.nan)
-        return x.astype(rhs.dtype)
+            if method == "pardiso":
+                x = _pardiso_for(static).solve(data, rhs)  # K is symmetric: K^T x = b is the same
+            else:
+                x = superlu_factor(static, data).solve(rhs, trans="T" if transpose else "N")
+        except (RuntimeError, pypardiso.PyPardisoError if pypardiso else RuntimeError):
+            x = np.full_like(rhs, np.nan)  # singular: NaN, Newton treats it as a failed step
+        return np.asarray(x, dtype=rhs.dtype)
     return solve
 
 
@@ -52,14 +126,18 @@ def _dense(static: ModelStatic, data, transpose: bool):
 
 
 def solve(static: ModelStatic, data: jax.Array, rhs: jax.Array, transpose: bool = False,
-          method: str = "superlu") -> jax.Array:
+          method: str = DEFAULT_SOLVER) -> jax.Array:
     """Solve K x = rhs (or K^T x = rhs) for K given as CSC data (nnz,) on the model pattern.
 
-    Works inside jit (host callback for "superlu"). A singular K gives NaN, not an exception.
+    rhs: (n_free,) or (n_free, k). Works inside jit (host callback for "pardiso" and
+    "superlu"). A singular K gives NaN, not an exception.
     """
-    if method == "superlu":
+    if method in ("pardiso", "superlu"):
+        if method == "pardiso" and pypardiso is None:
+            raise ValueError("linear solver 'pardiso' needs pypardiso with MKL (x86-64); use 'superlu'")
         out = jax.ShapeDtypeStruct(rhs.shape, rhs.dtype)
-        return jax.pure_callback(_host_superlu(static, transpose), out, data, rhs, vmap_method="sequential")
+        return jax.pure_callback(_host_solver(static, method, transpose), out, data, rhs,
+                                 vmap_method="sequential")
     if method == "dense":
         return jnp.linalg.solve(_dense(static, data, transpose), rhs)
     raise ValueError(f"unknown linear solver {method!r}; choose one of {LINEAR_SOLVERS}")

@@ -28,8 +28,10 @@ class NewtonOptions(NamedTuple):
     rtol: converged when ||r|| <= rtol * ||f_ext|| (f_ext = load vector at u = 0, pressure
     included) [-]; stall_rtol: also converged when ||r|| <= stall_rtol * ||f_ext|| and a
     Newton step no longer halves it (round-off floor); max_iters: total Newton iterations over all load steps; max_step_iters:
-    iterations before a load step is halved; line_search_steps: step halvings tried;
-    min_step_length: a line-search step shorter than this halves the load increment instead;
+    iterations before a load step is halved; free_steps: the first Newton steps of a load
+    step are taken in full (halved only while the energy is not finite), later ones must
+    decrease the energy (Armijo) -- and a load step whose energy after `free_steps` is above
+    its start is halved (a watchdog; see `_newton`); line_search_steps: step halvings tried;
     initial_load_step: first load increment [-]; min_load_step: smallest load increment
     before giving up [-]; linear_solver: backend name.
     """
@@ -37,12 +39,12 @@ class NewtonOptions(NamedTuple):
     rtol: float = 1e-8
     stall_rtol: float = 1e-6
     max_iters: int = 200
-    max_step_iters: int = 30
+    max_step_iters: int = 25
+    free_steps: int = 5
     line_search_steps: int = 8
-    min_step_length: float = 0.0
-    initial_load_step: float = 0.25
+    initial_load_step: float = 1.0
     min_load_step: float = 1.0 / 64
-    linear_solver: str = "superlu"
+    linear_solver: str = linsolve.DEFAULT_SOLVER
 
 
 class EquilibriumResult(NamedTuple):
@@ -62,6 +64,19 @@ def scale_loads(params: Params, t) -> Params:
 
 
 def _newton(model: Model, params: Params, u0: jax.Array, opts: NewtonOptions) -> EquilibriumResult:
+    """Newton iterations over adaptive load steps in one while_loop (see NewtonOptions).
+
+    Globalisation. Slender bodies: the linearised first step stretches the body (the energy
+    rises by orders of magnitude) although full Newton steps then converge quadratically; an
+    energy-monotone line search there crawls (strip: 29 iterations instead of 8). So the first
+    `free_steps` steps of a load step are taken in full while the Newton steps shrink
+    (||du_k|| <= ||du_k-1||, a contraction test in the spirit of Deuflhard's affine-covariant
+    Newton). A step that grows means the last full step went astray (finger: 22 mm, then
+    156 mm): return to the point before it and line-search along its direction (Armijo on the
+    energy), monotone for the rest of the load step. A watchdog halves the load increment when
+    the energy after the free steps is still above the step's start, or after
+    `max_step_iters`.
+    """
     dtype = u0.dtype
     ref = jnp.linalg.norm(residual(model, jnp.zeros_like(u0), params))
     tol = opts.rtol * ref
@@ -70,18 +85,14 @@ def _newton(model: Model, params: Params, u0: jax.Array, opts: NewtonOptions) ->
         e = energy(model, u, p)
         return jnp.where(jnp.isfinite(e), e, jnp.inf)
 
-    def newton_step(u, p, r):
-        """One Newton step with a backtracking (Armijo) line search on the energy.
-        Returns the new iterate and the accepted step length."""
-        K = tangent_values(model, u, p)
-        du = linsolve.solve(model.static, K, -r, method=opts.linear_solver)
-        e0 = finite_energy(u, p)
-        slope = jnp.dot(r, du)  # directional derivative of Pi along du (negative for descent)
+    def line_search(u, du, e0, slope, p, monotone):
+        """Largest alpha in 1, 1/2, ... with finite energy and, if monotone, Armijo decrease."""
         slack = 1e-11 * jnp.abs(e0)  # energy round-off: do not reject steps that only fail by it
 
         def cond(c):
             alpha, e, k = c
-            return (e > e0 + 1e-4 * alpha * slope + slack) & (k < opts.line_search_steps)
+            reject = (e > e0 + 1e-4 * alpha * slope + slack) & monotone
+            return (reject | ~jnp.isfinite(e)) & (k < opts.line_search_steps)
 
         def body(c):
             alpha, _, k = c
@@ -90,7 +101,7 @@ def _newton(model: Model, params: Params, u0: jax.Array, opts: NewtonOptions) ->
 
         alpha, e, _ = jax.lax.while_loop(cond, body, (jnp.ones((), dtype), finite_energy(u + du, p), 0))
         ok = jnp.all(jnp.isfinite(du)) & jnp.isfinite(e)
-        return jnp.where(ok, u + alpha * du, jnp.full_like(u, jnp.nan)), jnp.where(ok, alpha, 0.0)
+        return jnp.where(ok, u + alpha * du, jnp.full_like(u, jnp.nan))
 
     def predict(u_acc, t_acc, u_prev, t_prev, t_next):
         """Secant predictor along the load path (zero slope on the first step)."""
@@ -98,52 +109,66 @@ def _newton(model: Model, params: Params, u0: jax.Array, opts: NewtonOptions) ->
         slope = jnp.where(span > 0, (t_next - t_acc) / jnp.where(span > 0, span, 1.0), 0.0)
         return u_acc + slope * (u_acc - u_prev)
 
-    # carry: u, (u, t) accepted, (u, t) accepted before, dt, iterations in step, total, |r|, status
     RUNNING, CONVERGED, FAILED = 0, 1, 2
+    inf = jnp.asarray(jnp.inf, dtype)
+
+    def new_step(c, u, dt, status):
+        """Carry for a fresh load step starting at u."""
+        return dict(c, u=u, dt=dt, k=0, rn_prev=inf, e_start=inf, free=True, u_back=u,
+                    du_back=jnp.zeros_like(u), e_back=inf, slope_back=jnp.zeros((), dtype), status=status)
 
     def body(c):
-        u, u_acc, t_acc, u_prev, t_prev, dt, k, n, rn_prev, status = c
-        t = jnp.minimum(t_acc + dt, 1.0)
+        t = jnp.minimum(c["t_acc"] + c["dt"], 1.0)
         p = scale_loads(params, t)
+        u, k = c["u"], c["k"]
         r = residual(model, u, p)
         rn = jnp.linalg.norm(r)
-        stalled = (k > 0) & (rn <= opts.stall_rtol * ref * t) & (rn > 0.5 * rn_prev)
+        stalled = (k > 0) & (rn <= opts.stall_rtol * ref * t) & (rn > 0.5 * c["rn_prev"])
         ok = (rn <= tol * t) | stalled
         bad = (~jnp.isfinite(rn)) | (k >= opts.max_step_iters)
 
-        def accept(_):
+        def accept(c):
             done = t >= 1.0
-            ndt = jnp.where(done, dt, jnp.minimum(2.0 * dt, 1.0 - t))
-            un = predict(u, t, u_acc, t_acc, jnp.minimum(t + ndt, 1.0))
-            return un, u, t, u_acc, t_acc, ndt, 0, n, jnp.inf * rn, jnp.where(done, CONVERGED, RUNNING)
+            ndt = jnp.where(done, c["dt"], jnp.minimum(2.0 * c["dt"], 1.0 - t))
+            un = predict(u, t, c["u_acc"], c["t_acc"], jnp.minimum(t + ndt, 1.0))
+            c = dict(c, u_acc=u, t_acc=t, u_prev=c["u_acc"], t_prev=c["t_acc"], rn_acc=rn)
+            return new_step(c, un, ndt, jnp.where(done, CONVERGED, RUNNING))
 
-        def cut(_):
-            ndt = 0.5 * dt
-            st = jnp.where(ndt < opts.min_load_step, FAILED, RUNNING)
-            un = predict(u_acc, t_acc, u_prev, t_prev, t_acc + ndt)
-            return un, u_acc, t_acc, u_prev, t_prev, ndt, 0, n, jnp.inf * rn, st
+        def cut(c):
+            ndt = 0.5 * c["dt"]
+            un = predict(c["u_acc"], c["t_acc"], c["u_prev"], c["t_prev"], c["t_acc"] + ndt)
+            return new_step(c, un, ndt, jnp.where(ndt < opts.min_load_step, FAILED, RUNNING))
 
-        def step(_):
-            un, alpha = newton_step(u, p, r)
-            # a heavily damped step means the load increment is too large for Newton's
-            # linearisation (typical of slender bodies rotating): retry a smaller increment
-            give_up = (alpha < opts.min_step_length) & (dt > opts.min_load_step)
-            kk = jnp.where(give_up, opts.max_step_iters, k + 1)
-            st = jnp.where(n + 1 >= opts.max_iters, FAILED, RUNNING)
-            return un, u_acc, t_acc, u_prev, t_prev, dt, kk, n + 1, rn, st
+        def step(c):
+            K = tangent_values(model, u, p)
+            du = linsolve.solve(model.static, K, -r, method=opts.linear_solver)
+            e = finite_energy(u, p)
+            slope = jnp.dot(r, du)  # directional derivative of Pi along du (< 0 for descent)
+            grew = c["free"] & (k > 0) & ~(jnp.linalg.norm(du) <= jnp.linalg.norm(c["du_back"]))
+            free = c["free"] & (k < opts.free_steps) & ~grew
+            pick = lambda back, here: jnp.where(grew, back, here)
+            un = line_search(pick(c["u_back"], u), pick(c["du_back"], du), pick(c["e_back"], e),
+                             pick(c["slope_back"], slope), p, monotone=~free)
+            e_start = jnp.where(k == 0, e, c["e_start"])
+            diverging = (k == opts.free_steps) & (e > e_start) & (c["dt"] > opts.min_load_step)
+            return dict(c, u=un, k=jnp.where(diverging, opts.max_step_iters, k + 1), n=c["n"] + 1, rn_prev=rn,
+                        e_start=e_start, free=free, u_back=u, du_back=du, e_back=e, slope_back=slope,
+                        status=jnp.where(c["n"] + 1 >= opts.max_iters, FAILED, RUNNING))
 
         branch = jnp.where(ok, 0, jnp.where(bad, 1, 2))
-        return jax.lax.switch(branch, (accept, cut, step), None)
+        return jax.lax.switch(branch, (accept, cut, step), c)
 
     zero = jnp.zeros((), dtype)
-    dt0 = jnp.asarray(opts.initial_load_step, dtype)
-    init = (u0, u0, zero, u0, zero, dt0, 0, 0, jnp.inf * jnp.ones((), dtype), RUNNING)
+    init = dict(u_acc=u0, t_acc=zero, u_prev=u0, t_prev=zero, n=0, rn_acc=inf)
+    init = new_step(init, u0, jnp.asarray(opts.initial_load_step, dtype), RUNNING)
     # a zero load is solved by u = 0 exactly
-    init = jax.lax.cond(ref == 0, lambda c: (jnp.zeros_like(u0),) * 2 + (jnp.ones((), dtype),) + c[3:9]
-                        + (CONVERGED,), lambda c: c, init)
-    u, u_acc, t_acc, _, _, _, _, n, rn, status = jax.lax.while_loop(lambda c: c[-1] == RUNNING, body, init)
-    converged = status == CONVERGED
-    return EquilibriumResult(jnp.where(converged, u, u_acc), n, rn, converged, t_acc)
+    init = jax.lax.cond(ref == 0, lambda c: dict(c, u=jnp.zeros_like(u0), u_acc=jnp.zeros_like(u0),
+                                                 t_acc=jnp.ones((), dtype), rn_acc=zero, status=CONVERGED),
+                        lambda c: c, init)
+    c = jax.lax.while_loop(lambda c: c["status"] == RUNNING, body, init)
+    converged = c["status"] == CONVERGED
+    # residual norm: of the returned state (the last accepted load step's when not converged)
+    return EquilibriumResult(c["u_acc"], c["n"], c["rn_acc"], converged, c["t_acc"])
 
 
 @partial(jax.custom_vjp, nondiff_argnums=(3,))

@@ -25,12 +25,11 @@ def test_strip_stl_mesh_volume_and_sets(tmp_path):
 
 def test_finger_chamber_is_closed_and_has_the_cavity_volume(tmp_path):
     g = dv.FingerGeometry()
-    mesh = dv.finger_mesh(max_cell=(0.009, 0.007, 0.007), stl=dv.write_finger_stl(g, tmp_path / "f.stl"))
+    mesh = dv.finger_mesh(max_cell=(0.012, 0.009, 0.0105), stl=dv.write_finger_stl(g, tmp_path / "f.stl"))
     check_closed(mesh.face_sets["chamber"], "chamber")
     model = fj.build_model(mesh, "linear", constraint_EA=g.layer_EA)
-    block = (g.length - (g.n_chambers - 1) * g.gap) / g.n_chambers
-    cavity = (block - 2 * g.end_wall) * (g.width - 2 * g.side_wall) * (g.height - g.roof - g.base_thickness)
-    assert np.isclose(float(model.chamber_v0), g.n_chambers * cavity, rtol=1e-9)  # normals out of the cavity
+    cavity = (g.length - 2 * g.end_wall) * (g.width - 2 * g.side_wall) * (g.height - g.roof - g.base_thickness)
+    assert np.isclose(float(model.chamber_v0), cavity, rtol=1e-9)  # normals out of the cavity
     xs, ys, zs, solid = dv._finger_occupancy(g)
     cell_vol = np.einsum("i,j,k->ijk", np.diff(xs), np.diff(ys), np.diff(zs))
     assert np.isclose(_volume(mesh), cell_vol[solid].sum(), rtol=1e-9)

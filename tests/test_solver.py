@@ -18,12 +18,12 @@ def strip():
 
 @pytest.fixture(scope="module")
 def small_finger():
-    # a two-chamber finger, coarse: same features (chamber, constraint layer, pads) at test cost
-    g = dv.FingerGeometry(length=0.0375, n_chambers=2, pad_positions=(0.02,), sensor_length=0.03, n_sensor_points=3)
+    # a short finger, coarse: same features (chamber, constraint layer, pads) at test cost
+    g = dv.FingerGeometry(length=0.04, pad_positions=(0.02,), sensor_length=0.03, n_sensor_points=3)
     import tempfile, pathlib
     stl = pathlib.Path(tempfile.mkdtemp()) / "finger_small.stl"
     dv.write_finger_stl(g, stl)
-    mesh = dv.finger_mesh(max_cell=(0.009, 0.014, 0.013), g=g, stl=stl)
+    mesh = dv.finger_mesh(max_cell=(0.012, 0.009, 0.0105), g=g, stl=stl)
     return fj.build_model(mesh, "neo_hookean", pads=dv.finger_pads(g), constraint_EA=g.layer_EA)
 
 
@@ -67,7 +67,7 @@ def test_strip_gradients_match_central_differences(strip):
 
 
 def test_finger_gradients_match_central_differences(small_finger):
-    p = fj.make_params(small_finger, E=1.37e6, nu=0.45, scale=1.1, pressure=1500.0, forces=[0.3],
+    p = fj.make_params(small_finger, E=1.37e6, nu=0.45, scale=1.1, pressure=15e3, forces=[0.3],
                        gravity=(0.0, 0.0, -9.81), density=1100.0)
 
     def loss(U):
@@ -157,7 +157,8 @@ def test_large_deflection_cantilever_matches_elastica(material):
 
 
 def test_constraint_layer_keeps_its_length(small_finger):
-    p = fj.make_params(small_finger, E=1.37e6, pressure=1800.0, forces=[2.0])
+    # the nominal load: DESIGN.md's 1.8 kPa (x the pressure scale) plus 5 N
+    p = fj.make_params(small_finger, E=1.37e6, pressure=dv.FINGER_NOMINAL_PRESSURE, forces=[5.0])
     res, U = fj.solve_full(small_finger, p)
     assert bool(res.converged)
     assert float(fj.constraint_length_error(small_finger, U)) < 1e-3
