@@ -5,8 +5,10 @@
 Prints one JSON object per device: dofs, element, forward_ms (median Newton solve to
 convergence from the undeformed state at the nominal load, after a warm-up compile),
 forward_grad_ms (forward plus the gradient of the tip position w.r.t. E, nu and the loads),
-newton_iters, rss_mb, discretization_err_pct (tip deflection against a mesh refined 2x
-along every axis, i.e. about 8x the DOFs) and, on the strip row, jaxfem_forward_ms (same
+newton_iters, rss_mb, discretization_err_pct (tip deflection against its Richardson
+extrapolation from the default mesh and two uniform refinements, cells / 2 and / 3, the
+convergence order estimated from the three; the finest has >= 8x the DOFs and its own
+deviation is reported too) and, on the strip row, jaxfem_forward_ms (same
 mesh, Neo-Hookean material and load in jax-fem, run in its own environment made by
 experiments/jaxfem/setup_env.sh; null with a reason when that environment is absent).
 """
@@ -32,8 +34,8 @@ from fem_jax import devices as dv  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 DEVICES = {
-    "strip": dict(build=dv.strip_model, max_cell=(0.010, 0.005, 0.002)),
-    "finger": dict(build=dv.finger_model, max_cell=(0.009, 0.014, 0.013)),
+    "strip": dict(build=dv.strip_model, max_cell=dv.STRIP_MAX_CELL),
+    "finger": dict(build=dv.finger_model, max_cell=dv.FINGER_MAX_CELL),
 }
 
 
@@ -41,6 +43,22 @@ def _tip_deflection(model, params):
     res, U = fj.solve_full(model, params)
     tip = fj.effector_positions(model, U, "tip") - fj.effector_positions(model, jnp.zeros_like(U), "tip")
     return float(jnp.linalg.norm(tip)), res
+
+
+def richardson(values, refinements=(1.0, 2.0, 3.0)):
+    """Extrapolate u(h) = u* + C h^p from three meshes with cell sizes h0 / refinements.
+
+    Returns (u*, p); p solves (u1 - u2) / (u2 - u3) = (1 - r2^-p) / (r2^-p - r3^-p)."""
+    from scipy.optimize import brentq
+    u1, u2, u3 = values
+    _, r2, r3 = refinements
+    ratio = (u1 - u2) / (u2 - u3)
+    f = lambda p: (1 - r2 ** -p) / (r2 ** -p - r3 ** -p) - ratio
+    if not (f(0.05) < 0 < f(8.0)):  # not monotone convergence: no order to estimate
+        return None, None
+    p = brentq(f, 0.05, 8.0)
+    C = (u2 - u3) / (r2 ** -p - r3 ** -p)
+    return u3 - C * r3 ** -p, p
 
 
 def _median_ms(fn, repeats):
@@ -92,13 +110,22 @@ def bench(device: str, repeats: int, reference: bool, jaxfem: bool) -> dict:
                newton_iters=int(res.iterations), converged=bool(res.converged),
                rss_mb=round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1))
     if reference:
-        fine = spec["build"](max_cell=tuple(0.5 * c for c in spec["max_cell"]))
-        d_coarse, r1 = _tip_deflection(model, params)
-        d_fine, r2 = _tip_deflection(fine, dv.nominal_params(fine, device))
-        ok = bool(r1.converged) and bool(r2.converged)
-        row.update(reference_dofs=int(fine.static.n_free),
-                   discretization_err_pct=round(100 * abs(d_coarse - d_fine) / d_fine, 3) if ok else None,
-                   tip_deflection_mm=round(1e3 * d_coarse, 3), reference_tip_deflection_mm=round(1e3 * d_fine, 3))
+        deflections, dofs = [], []
+        for k in (1.0, 2.0, 3.0):
+            m = model if k == 1.0 else spec["build"](max_cell=tuple(c / k for c in spec["max_cell"]))
+            d, r = _tip_deflection(m, dv.nominal_params(m, device))
+            print(f"  {device}: mesh cells / {k:g}: {m.static.n_free} DOFs, tip {1e3 * d:.4f} mm, "
+                  f"converged {bool(r.converged)}", file=sys.stderr, flush=True)
+            deflections.append(d if bool(r.converged) else np.nan)
+            dofs.append(int(m.static.n_free))
+        extrapolated, order = richardson(deflections)
+        d0 = deflections[0]
+        row.update(reference_dofs=dofs[-1], tip_deflection_mm=round(1e3 * d0, 4),
+                   refined_tip_deflection_mm=[round(1e3 * d, 4) for d in deflections[1:]],
+                   err_vs_finest_pct=round(100 * abs(d0 - deflections[-1]) / deflections[-1], 3),
+                   convergence_order=None if order is None else round(order, 2),
+                   extrapolated_tip_deflection_mm=None if extrapolated is None else round(1e3 * extrapolated, 4),
+                   discretization_err_pct=None if extrapolated is None else round(100 * abs(d0 - extrapolated) / extrapolated, 3))
     if device == "strip":
         ms, why = _jaxfem(model, params) if jaxfem else (None, "skipped (--skip-jaxfem)")
         row["jaxfem_forward_ms"] = ms

@@ -69,6 +69,10 @@ class FingerGeometry:
     pad_positions: tuple = (0.020, 0.0425, 0.065, 0.080)
 
 
+# default meshes [m] (largest cell per axis): measured discretisation errors in README
+STRIP_MAX_CELL = (0.004, 0.010, 0.001)
+FINGER_MAX_CELL = (0.010, 0.009, 0.0105)
+
 STRIP_MATERIAL = dict(E=30e6, nu=0.45, density=1200.0)   # TPU 95A, anchors.md range 24-247 MPa
 FINGER_MATERIAL = dict(E=1.37e6, nu=0.45, density=1100.0)  # the paper's identified E
 # DESIGN.md's finger pressures (0-1.8 kPa; sweeps 0-2 kPa; 1.5 and 1.2 kPa) times this factor
@@ -127,7 +131,7 @@ def _chamber_faces(mesh: Mesh, lines, solid) -> np.ndarray:
     return faces[on_cavity][:, [0, 2, 1, 5, 4, 3]]  # flip: normals out of the cavity
 
 
-def strip_mesh(max_cell=(0.010, 0.005, 0.002), element="TET10", g: StripGeometry = StripGeometry(),
+def strip_mesh(max_cell=STRIP_MAX_CELL, element="TET10", g: StripGeometry = StripGeometry(),
                stl: Path | None = None) -> Mesh:
     """Mesh the strip STL (written if absent) with named sets: clamped (x = 0), sensor points on
     the mid-plane (orientation effectors), markers on the narrow side y = 0 (first 8 over the
@@ -152,7 +156,7 @@ def strip_pads(g: StripGeometry = StripGeometry()) -> tuple:
                  for k, x in enumerate(xs))
 
 
-def finger_mesh(max_cell=(0.004, 0.0033, 0.0065), element="TET10", g: FingerGeometry = FingerGeometry(),
+def finger_mesh(max_cell=FINGER_MAX_CELL, element="TET10", g: FingerGeometry = FingerGeometry(),
                 stl: Path | None = None) -> Mesh:
     """Mesh the finger STL with named sets: clamped (x = 0), chamber faces, the constraint
     layer (bottom nodes on the mid-width line, ordered along x), sensor points on it,
@@ -183,12 +187,12 @@ def finger_pads(g: FingerGeometry = FingerGeometry()) -> tuple:
                  for x in g.pad_positions)
 
 
-def strip_model(material="neo_hookean", max_cell=(0.010, 0.005, 0.002), element="TET10",
+def strip_model(material="neo_hookean", max_cell=STRIP_MAX_CELL, element="TET10",
                 g: StripGeometry = StripGeometry()) -> Model:
     return build_model(strip_mesh(max_cell, element, g), material, pads=strip_pads(g))
 
 
-def finger_model(material="neo_hookean", max_cell=(0.004, 0.0033, 0.0065), element="TET10",
+def finger_model(material="neo_hookean", max_cell=FINGER_MAX_CELL, element="TET10",
                  g: FingerGeometry = FingerGeometry()) -> Model:
     return build_model(finger_mesh(max_cell, element, g), material, pads=finger_pads(g), constraint_EA=g.layer_EA)
 

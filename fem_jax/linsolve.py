@@ -70,7 +70,7 @@ class _Pardiso:
         self.solver.set_iparm(8, 0)   # refinement only after perturbed pivots (MKL: then two steps)
         self.solver.set_iparm(10, 8)  # pivot perturbation 1e-8 (symmetric indefinite default)
         self.solver.set_iparm(21, 1)  # Bunch-Kaufman 1x1 and 2x2 pivots (indefinite K)
-        self.analysed = False
+        self.factored = None  # upper-triangle data of the matrix factorised now
         self.lock = threading.Lock()  # PARDISO's handle is not re-entrant
 
     def _call(self, A, phase, b):
@@ -78,18 +78,21 @@ class _Pardiso:
         return self.solver._call_pardiso(A, b)  # pypardiso's raw phase interface
 
     def solve(self, data: np.ndarray, rhs: np.ndarray) -> np.ndarray:
+        """x (n, k) for K x = rhs (n, k); a repeated K (the adjoint or W at a state just
+        factorised) reuses the stored factorisation (comparing data costs ~1 % of factoring)."""
         n = len(self.indptr) - 1
-        A = sp.csr_matrix((np.ascontiguousarray(data[self.keep], dtype=np.float64), self.indices, self.indptr),
-                          shape=(n, n))
-        b = np.asfortranarray(rhs.reshape(n, -1), dtype=np.float64)
+        upper = np.ascontiguousarray(data[self.keep], dtype=np.float64)
+        A = sp.csr_matrix((upper, self.indices, self.indptr), shape=(n, n))
+        b = np.asfortranarray(rhs, dtype=np.float64)
         with self.lock:
-            if not self.analysed:
+            if self.factored is None:
                 self.solver._check_A(A)  # sorts indices, sets CSR mode
                 self._call(A, 11, b)
-                self.analysed = True
-            self._call(A, 22, b)
-            x = self._call(A, 33, b)
-        return x.reshape(rhs.shape)
+            if self.factored is None or not np.array_equal(upper, self.factored):
+                self.factored = None
+                self._call(A, 22, b)
+                self.factored = upper
+            return self._call(A, 33, b)
 
 
 _PARDISO: "weakref.WeakKeyDictionary[ModelStatic, _Pardiso]" = weakref.WeakKeyDictionary()
@@ -102,20 +105,37 @@ def _pardiso_for(static: ModelStatic) -> _Pardiso:
     return _PARDISO[static]
 
 
-def _host_solver(static: ModelStatic, method: str, transpose: bool):
+def _host_solver(static: ModelStatic, method: str, transpose: bool, rhs_ndim: int):
+    """Host function for pure_callback with vmap_method="expand_dims": under vmap, data
+    (..., nnz) and rhs (..., n[, k]) carry leading batch axes (size 1 where unbatched). One
+    factorisation per distinct matrix; all right-hand sides of a matrix in one back-solve."""
     def solve(data, rhs):
         data, rhs = np.asarray(data), np.asarray(rhs)
-        if not (np.all(np.isfinite(data)) and np.all(np.isfinite(rhs))):
-            return np.full_like(rhs, np.nan)  # PARDISO can crash the process on NaN input
-        try:
-            if method == "pardiso":
-                x = _pardiso_for(static).solve(data, rhs)  # K is symmetric: K^T x = b is the same
-            else:
-                x = superlu_factor(static, data).solve(rhs, trans="T" if transpose else "N")
-        except (RuntimeError, pypardiso.PyPardisoError if pypardiso else RuntimeError):
-            x = np.full_like(rhs, np.nan)  # singular: NaN, Newton treats it as a failed step
-        return np.asarray(x, dtype=rhs.dtype)
+        base = rhs.shape[rhs.ndim - rhs_ndim:]  # (n,) or (n, k)
+        n = base[0]
+        batch = np.broadcast_shapes(data.shape[:-1], rhs.shape[:rhs.ndim - rhs_ndim])
+        D = data.reshape(-1, data.shape[-1])
+        R = np.broadcast_to(rhs, batch + base).reshape((-1, n, int(np.prod(base[1:], dtype=int))))
+        if len(D) == 1:  # one matrix (the usual case: a batch of right-hand sides)
+            x = _solve_host(static, method, transpose, D[0], R.transpose(1, 0, 2).reshape(n, -1))
+            x = x.reshape(n, len(R), -1).transpose(1, 0, 2)
+        else:
+            D = np.broadcast_to(data, batch + data.shape[-1:]).reshape(-1, data.shape[-1])
+            x = np.stack([_solve_host(static, method, transpose, d, r) for d, r in zip(D, R)])
+        return x.reshape(batch + base).astype(rhs.dtype)
     return solve
+
+
+def _solve_host(static, method, transpose, data, rhs):
+    """x (n, m) for K x = rhs (n, m), K from CSC data (nnz,)."""
+    if not (np.all(np.isfinite(data)) and np.all(np.isfinite(rhs))):
+        return np.full_like(rhs, np.nan)  # PARDISO can crash the process on NaN input
+    try:
+        if method == "pardiso":
+            return _pardiso_for(static).solve(data, rhs)  # K is symmetric: K^T x = b is the same
+        return superlu_factor(static, data).solve(rhs, trans="T" if transpose else "N")
+    except (RuntimeError, pypardiso.PyPardisoError if pypardiso else RuntimeError):
+        return np.full_like(rhs, np.nan)  # singular: NaN, Newton treats it as a failed step
 
 
 def _dense(static: ModelStatic, data, transpose: bool):
@@ -136,8 +156,8 @@ def solve(static: ModelStatic, data: jax.Array, rhs: jax.Array, transpose: bool 
         if method == "pardiso" and pypardiso is None:
             raise ValueError("linear solver 'pardiso' needs pypardiso with MKL (x86-64); use 'superlu'")
         out = jax.ShapeDtypeStruct(rhs.shape, rhs.dtype)
-        return jax.pure_callback(_host_solver(static, method, transpose), out, data, rhs,
-                                 vmap_method="sequential")
+        return jax.pure_callback(_host_solver(static, method, transpose, rhs.ndim), out, data, rhs,
+                                 vmap_method="expand_dims")
     if method == "dense":
         return jnp.linalg.solve(_dense(static, data, transpose), rhs)
     raise ValueError(f"unknown linear solver {method!r}; choose one of {LINEAR_SOLVERS}")

@@ -308,7 +308,7 @@ def check_mesh(mesh: Mesh, rel_volume_tol: float = 1e-9) -> dict:
         if len(faces) == 0:
             raise MeshError(f"{where}: face set {name!r} is empty")
         if name == "chamber":
-            check_closed(faces, f"{where}: chamber surface")
+            check_closed(faces, f"{where}: chamber surface", symmetry_planes(mesh))
     for name, pts in mesh.point_sets.items():
         embed_points(mesh, pts, set_name=name)
     return {
@@ -320,15 +320,40 @@ def check_mesh(mesh: Mesh, rel_volume_tol: float = 1e-9) -> dict:
     }
 
 
-def check_closed(faces: np.ndarray, what: str = "surface"):
-    """MeshError unless every corner edge is shared by exactly two faces with opposite sense."""
+SYMMETRY_SETS = ("fixed_x", "fixed_y", "fixed_z")  # node sets with one displacement component fixed
+
+
+def symmetry_planes(mesh: Mesh, tol: float = 1e-9) -> list[np.ndarray]:
+    """Node masks (n_nodes,) of the symmetry planes through the origin: nodes of set fixed_x on
+    x = 0, fixed_y on y = 0, fixed_z on z = 0 (their normal displacement is held at zero)."""
+    planes = []
+    for axis, name in enumerate(SYMMETRY_SETS):
+        if name in mesh.node_sets:
+            mask = np.zeros(mesh.n_nodes, bool)
+            idx = np.asarray(mesh.node_sets[name])
+            mask[idx[np.abs(mesh.nodes[idx, axis]) < tol]] = True
+            planes.append(mask)
+    return planes
+
+
+def check_closed(faces: np.ndarray, what: str = "surface", planes: list | None = None):
+    """MeshError unless every corner edge is shared by exactly two faces with opposite sense.
+
+    An edge with one face is allowed when both its nodes lie on one of `planes` (node masks
+    from `symmetry_planes`): the surface is then closed by its mirror image, and the part of
+    the enclosed volume's boundary in that plane contributes x . n = 0, so the chamber
+    volume (1/3) int x . n dA stays exact."""
     tri = faces[:, :3]
     directed = np.concatenate([tri[:, [0, 1]], tri[:, [1, 2]], tri[:, [2, 0]]])
     undirected = np.sort(directed, axis=1)
-    _, counts = np.unique(undirected, axis=0, return_counts=True)
-    if (counts != 2).any():
-        raise MeshError(f"{what} is not closed: {np.count_nonzero(counts != 2)} edge(s) not shared "
-                        f"by exactly two faces (a chamber must enclose a volume)")
+    edges, counts = np.unique(undirected, axis=0, return_counts=True)
+    on_plane = np.zeros(len(edges), bool)
+    for mask in planes or []:
+        on_plane |= mask[edges[:, 0]] & mask[edges[:, 1]]
+    bad = (counts > 2) | ((counts == 1) & ~on_plane)
+    if bad.any():
+        raise MeshError(f"{what} is not closed: {np.count_nonzero(bad)} edge(s) not shared "
+                        f"by exactly two faces (a chamber must enclose a volume, or end on a symmetry plane)")
     _, dcounts = np.unique(directed, axis=0, return_counts=True)
     if (dcounts != 1).any():
         raise MeshError(f"{what} is not consistently oriented")

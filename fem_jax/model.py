@@ -32,7 +32,7 @@ import numpy as np
 
 from .element import TRI_QUAD_POINTS, TRI_QUAD_WEIGHTS, element_geometry, tet_shape, tri_shape
 from .materials import MATERIALS, energy_density, first_piola
-from .mesh import Mesh, MeshError, boundary_faces, check_mesh, embed_points, face_centroids_normals
+from .mesh import SYMMETRY_SETS, Mesh, MeshError, boundary_faces, check_mesh, embed_points, face_centroids_normals
 
 
 class Params(NamedTuple):
@@ -184,21 +184,25 @@ def build_model(mesh: Mesh, material: str = "neo_hookean", pads: tuple = (),
                 constraint_EA: float = 0.0) -> Model:
     """Assemble the static model arrays of a checked mesh.
 
-    mesh: with node set "clamped" (required); optional face set "chamber", node set
+    mesh: with node set "clamped" (all components held) and/or symmetry sets fixed_x,
+    fixed_y, fixed_z (one component held); optional face set "chamber", node set
     "constraint_layer" (ordered polyline, needs constraint_EA [N] > 0) and point sets
     (embedded effectors). pads: Pad specs, in the order of Params.forces.
     """
     if material not in MATERIALS:
         raise ValueError(f"unknown material {material!r}; choose one of {MATERIALS}")
-    if "clamped" not in mesh.node_sets:
-        raise MeshError(f"mesh {mesh.name!r}: node set 'clamped' is required (no rigid-body motion allowed)")
+    if not any(k in mesh.node_sets for k in ("clamped",) + SYMMETRY_SETS):
+        raise MeshError(f"mesh {mesh.name!r}: node set 'clamped' (or symmetry sets {SYMMETRY_SETS}) is required "
+                        "(no rigid-body motion allowed)")
     quality = check_mesh(mesh)
     etype = mesh.etype
     n_nodes = mesh.n_nodes
     dNdX, qw = element_geometry(mesh.nodes, mesh.cells, etype)
 
     fixed = np.zeros(3 * n_nodes, bool)
-    fixed[(3 * np.asarray(mesh.node_sets["clamped"])[:, None] + np.arange(3)).ravel()] = True
+    fixed[(3 * np.asarray(mesh.node_sets.get("clamped", []), int)[:, None] + np.arange(3)).ravel()] = True
+    for axis, name in enumerate(SYMMETRY_SETS):  # symmetry planes: one component held
+        fixed[3 * np.asarray(mesh.node_sets.get(name, []), int) + axis] = True
     free = np.flatnonzero(~fixed)
     dof_to_free = -np.ones(3 * n_nodes, np.int64)
     dof_to_free[free] = np.arange(len(free))
@@ -210,7 +214,7 @@ def build_model(mesh: Mesh, material: str = "neo_hookean", pads: tuple = (),
     layer = np.asarray(mesh.node_sets.get("constraint_layer", np.zeros(0, int)), int)
     bars = np.stack([layer[:-1], layer[1:]], axis=1) if layer.size > 1 else np.zeros((0, 2), int)
     clamped = np.zeros(n_nodes, bool)
-    clamped[mesh.node_sets["clamped"]] = True
+    clamped[mesh.node_sets.get("clamped", [])] = True
     bars = bars[~(clamped[bars[:, 0]] & clamped[bars[:, 1]])]  # segments fixed at both ends do nothing
     if len(bars) and constraint_EA <= 0:
         raise ValueError("a constraint layer needs constraint_EA > 0 [N]")

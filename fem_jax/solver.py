@@ -4,10 +4,12 @@
 traced, so changing them never recompiles. The whole Newton loop runs inside one
 `lax.while_loop`; each linear solve goes to the selected backend (`linsolve`).
 
-Gradients are implicit: at the converged state u*(theta), r(u*, theta) = 0, so
-dL/dtheta = -a^T dr/dtheta with K^T a = dL/du* -- one adjoint solve with the tangent at the
-solution and one vector-Jacobian product of the residual, never differentiation through the
-iterations (SOFA has no counterpart; optimistix's implicit adjoint is the model).
+Derivatives are implicit: at the converged state u*(theta), r(u*, theta) = 0, so
+du* = -K^-1 dr/dtheta dtheta (forward mode, a custom JVP whose solve is a
+`custom_linear_solve`) and, transposed, dL/dtheta = -a^T dr/dtheta with K a = dL/du* (reverse
+mode: one adjoint solve with the tangent at the solution and one vector-Jacobian product of
+the residual) -- never differentiation through the iterations. Second derivatives (the inverse
+problem's exact optimality conditions) compose from the same rule.
 """
 from __future__ import annotations
 
@@ -171,33 +173,43 @@ def _newton(model: Model, params: Params, u0: jax.Array, opts: NewtonOptions) ->
     return EquilibriumResult(c["u_acc"], c["n"], c["rn_acc"], converged, c["t_acc"])
 
 
-@partial(jax.custom_vjp, nondiff_argnums=(3,))
+def tangent_solve(model: Model, u: jax.Array, params: Params, b: jax.Array,
+                  linear_solver: str = linsolve.DEFAULT_SOLVER) -> jax.Array:
+    """K(u)^-1 b [m] for b (n_free,) or (n_free, k) [N], as a `jax.lax.custom_linear_solve`:
+    differentiable in u, params and b in forward and reverse mode (its transpose is the same
+    solve, K being symmetric), with the sparse factorisation on the host. Under vmap all
+    right-hand sides share one factorisation."""
+    K = jax.lax.stop_gradient(tangent_values(model, u, params))  # only for the factorisation
+    matvec = lambda v: jax.jvp(lambda w: residual(model, w, params), (u,), (v,))[1]  # exact K v
+    solve = lambda _, rhs: linsolve.solve(model.static, K, rhs, method=linear_solver)
+    if b.ndim == 2:
+        return jax.vmap(lambda col: jax.lax.custom_linear_solve(matvec, col, solve, symmetric=True),
+                        in_axes=1, out_axes=1)(b)
+    return jax.lax.custom_linear_solve(matvec, b, solve, symmetric=True)
+
+
+@partial(jax.custom_jvp, nondiff_argnums=(3,))
 def _solve(model: Model, params: Params, u0: jax.Array, opts: NewtonOptions) -> EquilibriumResult:
     return _newton(model, params, u0, opts)
 
 
-def _solve_fwd(model, params, u0, opts):
-    res = _newton(model, params, u0, opts)
-    return res, (model, params, res.u)
+def _float0_like(x):
+    return np.zeros(np.shape(x), dtype=jax.dtypes.float0)
 
 
-def _zero_cotangent(x):
-    x = jnp.asarray(x)
-    if jnp.issubdtype(x.dtype, jnp.inexact):
-        return jnp.zeros_like(x)
-    return np.zeros(x.shape, dtype=jax.dtypes.float0)
-
-
-def _solve_bwd(opts, saved, g):
-    model, params, u = saved
-    K = tangent_values(model, u, params)
-    a = linsolve.solve(model.static, K, g.u, transpose=True, method=opts.linear_solver)
-    _, vjp = jax.vjp(lambda p: residual(model, u, p), params)
-    (g_params,) = vjp(-a)
-    return jax.tree_util.tree_map(_zero_cotangent, model), g_params, jnp.zeros_like(u)
-
-
-_solve.defvjp(_solve_fwd, _solve_bwd)
+@_solve.defjvp
+def _solve_jvp(opts, primals, tangents):
+    # implicit function theorem at r(u*, theta) = 0: du* = -K^-1 (dr/dtheta) dtheta. Reverse
+    # mode transposes this: one adjoint solve with K at the solution, one VJP of r -- never
+    # differentiation through the Newton iterations. Tangents of the model's arrays (mesh
+    # geometry) are not propagated.
+    model, params, u0 = primals
+    _, dparams, _ = tangents
+    res = _solve(model, params, u0, opts)
+    dr = jax.jvp(lambda p: residual(model, res.u, p), (params,), (dparams,))[1]
+    du = tangent_solve(model, res.u, params, -dr, opts.linear_solver)
+    zero = jnp.zeros_like(res.residual_norm)
+    return res, EquilibriumResult(du, _float0_like(res.iterations), zero, _float0_like(res.converged), zero)
 
 
 @partial(jax.jit, static_argnames=("options",))

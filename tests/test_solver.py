@@ -13,7 +13,7 @@ TIGHT = fj.NewtonOptions(rtol=1e-13, stall_rtol=1e-7)
 
 @pytest.fixture(scope="module")
 def strip():
-    return dv.strip_model("neo_hookean")
+    return dv.strip_model("neo_hookean", max_cell=(0.010, 0.005, 0.002))  # coarse: test cost
 
 
 @pytest.fixture(scope="module")
@@ -171,3 +171,52 @@ def test_constraint_layer_keeps_its_length(small_finger):
     x = X[top, 0] + np.asarray(U[top, 0])
     roof_strain = (x.max() - x.min()) / (X[top, 0].max() - X[top, 0].min()) - 1
     assert roof_strain > 10 * abs(float(fj.total_length_error(small_finger, U)))
+
+
+def _sphere_octant_shell(a, b, n_r, n_s):
+    """TET10 mesh of the octant x, y, z >= 0 of a hollow sphere (radii a < b [m]): three
+    cubed-sphere patches (the cube faces x = 1, y = 1, z = 1 projected radially), each a
+    structured box in (r, s, t) Kuhn-split so shared faces carry the same diagonals; symmetry
+    sets on the three coordinate planes, the inner surface as the chamber."""
+    from fem_jax.mesh import MeshError, _swap_corners_12, boundary_faces, face_centroids_normals, Mesh
+    box = fj.box_mesh((1.0, 1.0, 1.0), (n_r, n_s, n_s), "TET10")
+    r = a + (b - a) * box.nodes[:, 0]
+    s, t, one = box.nodes[:, 1], box.nodes[:, 2], np.ones(len(box.nodes))
+    nodes, cells = [], []
+    for k, cube in enumerate([(one, s, t), (s, one, t), (s, t, one)]):
+        c = np.stack(cube, 1)
+        nodes.append(r[:, None] * c / np.linalg.norm(c, axis=1, keepdims=True))
+        cells.append(box.cells + k * len(box.nodes))
+    nodes, cells = np.concatenate(nodes), np.concatenate(cells)
+    uniq, inv = np.unique(np.round(nodes / b, 10), axis=0, return_inverse=True)
+    merged = np.zeros((len(uniq), 3))
+    merged[inv.ravel()] = nodes
+    cells = inv.ravel()[cells]
+    x = merged[cells[:, :4]]
+    vol = np.einsum("ki,ki->k", np.cross(x[:, 1] - x[:, 0], x[:, 2] - x[:, 0]), x[:, 3] - x[:, 0])
+    cells[vol < 0] = _swap_corners_12(cells[vol < 0], "TET10")
+    mesh = Mesh(merged, cells, "TET10", name="sphere_octant")
+    faces = boundary_faces(mesh)
+    inner = np.all(np.abs(np.linalg.norm(merged[faces], axis=2) - a) < 1e-9 * b, axis=1)
+    sets = {name: np.flatnonzero(np.abs(merged[:, ax]) < 1e-12) for ax, name in enumerate(("fixed_x", "fixed_y", "fixed_z"))}
+    return fj.with_sets(mesh, node_sets=sets, face_sets={"chamber": faces[inner][:, [0, 2, 1, 5, 4, 3]]})
+
+
+@pytest.mark.parametrize("material", ["linear", "neo_hookean"])
+def test_pressurised_thick_sphere_matches_lame(material):
+    """Lame's thick-walled sphere, u(r) = p a^3 / (E (b^3 - a^3)) ((1 - 2 nu) r + (1 + nu) b^3 / (2 r^2)),
+    at p / E = 1e-4 (small strain): within 3 % at both surfaces, the error falling under refinement."""
+    a, b, E, nu, p = 0.01, 0.02, 1e6, 0.3, 100.0
+    lame = lambda r: p * a ** 3 / (E * (b ** 3 - a ** 3)) * ((1 - 2 * nu) * r + (1 + nu) * b ** 3 / (2 * r ** 2))
+    errors = []
+    for n_r, n_s in [(1, 2), (2, 4)]:
+        model = fj.build_model(_sphere_octant_shell(a, b, n_r, n_s), material)
+        assert np.isclose(float(model.chamber_v0), np.pi * a ** 3 / 6, rtol=1e-3)  # octant of the cavity
+        res, U = fj.solve_full(model, fj.make_params(model, E=E, nu=nu, pressure=p))
+        assert bool(res.converged)
+        X = np.asarray(model.nodes)
+        R = np.linalg.norm(X, axis=1)
+        ur = np.einsum("ki,ki->k", np.asarray(U), X / R[:, None])
+        err = max(np.max(np.abs(ur[np.isclose(R, rr)] / lame(rr) - 1)) for rr in (a, b))
+        errors.append(err)
+    assert errors[-1] < 0.03 and errors[-1] < errors[0], errors
