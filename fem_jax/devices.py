@@ -219,3 +219,29 @@ def nominal_params(model: Model, device: str) -> Params:
 
 if __name__ == "__main__":
     print(write_strip_stl(), write_finger_stl())
+
+
+# ---------------------------------------------------------------- inverse-problem defaults
+
+FINGER_MAX_FORCE = 8.0  # [N] bound on the arm's contact force (protocol peak 5 N)
+FINGER_MAX_PRESSURE = 2.2e3 * FINGER_PRESSURE_SCALE  # [Pa] above the 0-2 kPa sweeps (x scale)
+
+
+def finger_spec(model: Model, params: Params, pad: str = "x42mm", eps: float = 1e-8, **kw):
+    """The finger's inverse problem: known chamber pressure (an equality each frame) and the
+    unknown contact force at the known pad, 0..FINGER_MAX_FORCE, from the sensor points'
+    bending-plane positions."""
+    from .inverse import make_spec
+    return make_spec(model, params, ("pressure", pad), (True, False), (0.0, 0.0),
+                     (FINGER_MAX_PRESSURE, FINGER_MAX_FORCE), "sensor", "positions", eps=eps, **kw)
+
+
+def strip_spec(model: Model, params: Params, pads: tuple | None = None, f_max: float = 1.0,
+               eps: float = 1e-6, **kw):
+    """The strip's inverse problem: unknown pad forces (default all six, uniformly spaced as
+    in the paper), each within +-f_max [N], from the sensor points' tangent angles."""
+    from .inverse import make_spec
+    pads = tuple(pads or model.static.pad_names)
+    n = len(pads)
+    return make_spec(model, params, pads, (False,) * n, (-f_max,) * n, (f_max,) * n, "sensor", "angles",
+                     eps=eps, **kw)

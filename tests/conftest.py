@@ -2,3 +2,29 @@
 import jax
 
 jax.config.update("jax_enable_x64", True)
+
+
+import pathlib  # noqa: E402
+import tempfile  # noqa: E402
+
+import pytest  # noqa: E402
+
+import fem_jax as fj  # noqa: E402
+from fem_jax import devices as dv  # noqa: E402
+
+
+@pytest.fixture(scope="session")
+def strip():
+    return dv.strip_model("neo_hookean", max_cell=(0.010, 0.005, 0.002))  # coarse: test cost
+
+
+@pytest.fixture(scope="session")
+def small_finger():
+    # a short finger, coarse: same features (chamber, constraint layer, pads) at test cost
+    g = dv.FingerGeometry(length=0.04, pad_positions=(0.02,), sensor_length=0.03, n_sensor_points=3)
+    stl = pathlib.Path(tempfile.mkdtemp()) / "finger_small.stl"
+    dv.write_finger_stl(g, stl)
+    mesh = dv.finger_mesh(max_cell=(0.012, 0.009, 0.0105), g=g, stl=stl)
+    return fj.build_model(mesh, "neo_hookean", pads=dv.finger_pads(g), constraint_EA=g.layer_EA)
+
+

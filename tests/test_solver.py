@@ -11,22 +11,6 @@ from fem_jax import devices as dv
 TIGHT = fj.NewtonOptions(rtol=1e-13, stall_rtol=1e-7)
 
 
-@pytest.fixture(scope="module")
-def strip():
-    return dv.strip_model("neo_hookean", max_cell=(0.010, 0.005, 0.002))  # coarse: test cost
-
-
-@pytest.fixture(scope="module")
-def small_finger():
-    # a short finger, coarse: same features (chamber, constraint layer, pads) at test cost
-    g = dv.FingerGeometry(length=0.04, pad_positions=(0.02,), sensor_length=0.03, n_sensor_points=3)
-    import tempfile, pathlib
-    stl = pathlib.Path(tempfile.mkdtemp()) / "finger_small.stl"
-    dv.write_finger_stl(g, stl)
-    mesh = dv.finger_mesh(max_cell=(0.012, 0.009, 0.0105), g=g, stl=stl)
-    return fj.build_model(mesh, "neo_hookean", pads=dv.finger_pads(g), constraint_EA=g.layer_EA)
-
-
 def _check_gradients(model, params, loss_of_u, leaves, rel=1e-5, seed=0):
     def loss(p):
         res, U = fj.solve_full(model, p, options=TIGHT)

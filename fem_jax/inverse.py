@@ -1,0 +1,395 @@
+"""The inverse problem: sensed shape targets -> actuation (pressure, contact forces) and full shape.
+
+Per frame, with effectors delta_e(u) (SOFA PositionEffector: sensor-point angles or positions)
+and actuators lambda (SurfacePressureActuator: chamber pressure; ForcePointActuator: pad
+forces), the estimator is
+
+    lambda* = argmin_lambda  1/2 ||delta_e(u*(lambda)) - delta_target||^2 + 1/2 eps lambda^T S lambda
+              s.t. lambda_j = given value for the known actuators (pressure), lo <= lambda <= hi,
+
+solved as a sequence of QPs in W = d delta_e / d lambda = H_e K^-1 H_f^T (linearise at the current
+equilibrium, QP, re-equilibrate -- Gauss-Newton with bounds) to a fixed point. W comes from one
+factorisation of the tangent at the converged state and one back-solve per actuator column
+(forward-mode derivatives of the implicit equilibrium, batched).
+
+S = diag(W0^T W0) with W0 the response at the undeformed state: each actuator is weighted by its
+own effect on the effectors, so eps is unit-free -- the ridge relative to the data term, in the
+spirit of SOFA's QPInverseProblemSolver energy term.
+
+QP backends: "clarabel" (qpsolvers' Clarabel interior point, through a host callback) and
+"jax" (exact enumeration of the active sets of the box-constrained QP left after the known
+actuators are substituted: jittable and differentiable, for up to 8 unknown actuators).
+"""
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass
+from functools import partial
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import solver as fsolver
+from .model import Model, Params, effector_angles, effector_positions, full_displacement
+
+QP_BACKENDS = ("clarabel", "jax")
+# status codes of an estimate (EstimateResult.status)
+CONVERGED, MAX_ITERATIONS, QP_FAILED, EQUILIBRIUM_FAILED, BAD_INPUT = 0, 1, 2, 3, 4
+STATUS_NAMES = {CONVERGED: "converged", MAX_ITERATIONS: "max Gauss-Newton iterations",
+                QP_FAILED: "QP infeasible or failed", EQUILIBRIUM_FAILED: "equilibrium did not converge",
+                BAD_INPUT: "non-finite targets or known actuation out of range"}
+
+
+@dataclass(frozen=True, eq=False)
+class InverseSpec:
+    """What is estimated and from what (static: hashed by identity, one compile per spec).
+
+    actuators: names, in lambda order: "pressure" and/or pad names of the model.
+    known: per actuator, True when its value is given each frame (an equality).
+    lower, upper: bounds per actuator [Pa or N] (a known value outside them is bad input).
+    effector: point set read by the sensor; readout: "angles" (bending-plane tangent angle
+    [rad], strip) or "positions" (x and z of each point [m], finger).
+    eps: unit-free regularisation weight; S_diag: (n_act,) diag(W0^T W0) (from `make_spec`).
+    gn_rtol: converged when the predicted effector change of a step is below gn_rtol x
+    (||target - rest readout|| + 1e-9); max_gn_iters; qp: backend name.
+    """
+
+    actuators: tuple
+    known: tuple
+    lower: tuple
+    upper: tuple
+    effector: str
+    readout: str
+    eps: float
+    S_diag: tuple
+    gn_rtol: float = 1e-6
+    max_gn_iters: int = 20
+    qp: str = "clarabel"
+    newton: fsolver.NewtonOptions = fsolver.NewtonOptions()
+
+    @property
+    def n(self) -> int:
+        return len(self.actuators)
+
+
+class EstimateResult(NamedTuple):
+    """One frame: lam (n_act,) [Pa, N]; u (n_free,) [m]; markers (k, 3) [m] (all marker
+    positions); effector_residual (m,) readout minus target; iterations (Gauss-Newton);
+    status (see STATUS_NAMES)."""
+
+    lam: jax.Array
+    u: jax.Array
+    markers: jax.Array
+    effector_residual: jax.Array
+    iterations: jax.Array
+    status: jax.Array
+
+
+# ---------------------------------------------------------------- actuation <-> parameters
+
+
+def with_actuation(model: Model, spec: InverseSpec, params: Params, lam: jax.Array) -> Params:
+    """Params with the actuators' values lam (n_act,) written into pressure / pad forces."""
+    forces = params.forces
+    pressure = params.pressure
+    for j, name in enumerate(spec.actuators):
+        if name == "pressure":
+            pressure = lam[j]
+        else:
+            forces = forces.at[model.static.pad_names.index(name)].set(lam[j])
+    return params._replace(pressure=pressure, forces=forces)
+
+
+def readout(model: Model, spec: InverseSpec, U: jax.Array) -> jax.Array:
+    """Effector vector (m,) of the nodal displacement U (n_nodes, 3): angles [rad] or the
+    bending-plane (x, z) positions [m] of the effector points, flattened point by point."""
+    if spec.readout == "angles":
+        return effector_angles(model, U, spec.effector)
+    if spec.readout == "positions":
+        return effector_positions(model, U, spec.effector)[:, (0, 2)].ravel()
+    raise ValueError(f"unknown readout {spec.readout!r}; 'angles' or 'positions'")
+
+
+def effector_response(model: Model, spec: InverseSpec, params: Params, u: jax.Array):
+    """(readout (m,), W (m, n_act), X (n_free, n_act)) at the equilibrium u of params:
+    X = du*/dlam = K^-1 H_f^T and W = H_e X by forward-mode implicit derivatives, all actuator
+    columns batched on one factorisation of K(u)."""
+    def delta(lam):
+        res = fsolver._solve(model, with_actuation(model, spec, params, lam), u, spec.newton)
+        d = readout(model, spec, full_displacement(model, res.u))
+        return (d, res.u), d
+
+    (W, X), d = jax.jacfwd(delta, has_aux=True)(actuation_of(model, spec, params))
+    return d, W, X
+
+
+def actuation_of(model: Model, spec: InverseSpec, params: Params) -> jax.Array:
+    """The actuators' current values (n_act,) read from params."""
+    vals = [params.pressure if a == "pressure" else params.forces[model.static.pad_names.index(a)]
+            for a in spec.actuators]
+    return jnp.stack([jnp.asarray(v, params.forces.dtype) for v in vals])
+
+
+def make_spec(model: Model, params: Params, actuators, known, lower, upper, effector: str, readout_kind: str,
+              eps: float = 1e-6, **kw) -> InverseSpec:
+    """InverseSpec with S = diag(W0^T W0) from the response at the undeformed state (params'
+    material; loads zeroed)."""
+    n = len(actuators)
+    for name in actuators:
+        if name != "pressure" and name not in model.static.pad_names:
+            raise ValueError(f"actuator {name!r} is neither 'pressure' nor a pad of the model {model.static.pad_names}")
+    for what, v in (("known", known), ("lower", lower), ("upper", upper)):
+        if len(v) != n:
+            raise ValueError(f"{what} must have one entry per actuator ({n}), got {len(v)}")
+    if any(lo > hi for lo, hi in zip(lower, upper)):
+        raise ValueError(f"lower bounds {lower} exceed upper bounds {upper}")
+    if effector not in model.effectors:
+        raise ValueError(f"effector set {effector!r} not in the model's point sets {tuple(model.effectors)}")
+    spec = InverseSpec(tuple(actuators), tuple(bool(k) for k in known), tuple(map(float, lower)),
+                       tuple(map(float, upper)), effector, readout_kind, float(eps), (1.0,) * n, **kw)
+    if sum(not k for k in spec.known) > 8 and spec.qp == "jax":
+        raise ValueError("the 'jax' QP enumerates active sets: at most 8 unknown actuators")
+    rest = fsolver.scale_loads(params, 0.0)
+    _, W0, _ = _response_jit(model, spec, rest, jnp.zeros(model.static.n_free))
+    S = np.sum(np.asarray(W0) ** 2, axis=0)
+    if not np.all(S > 0):
+        raise ValueError(f"actuators {[a for a, s in zip(actuators, S) if s <= 0]} do not move the effectors")
+    return InverseSpec(**{**spec.__dict__, "S_diag": tuple(map(float, S))})
+
+
+@partial(jax.jit, static_argnums=(1,))
+def _response_jit(model, spec, params, u):
+    return effector_response(model, spec, params, u)
+
+
+# ---------------------------------------------------------------- the QP
+
+
+def qp_objective_terms(spec: InverseSpec, W, e, lam):
+    """P (n, n), q (n,) of the step QP in the absolute actuation x:
+    1/2 ||e + W (x - lam)||^2 + 1/2 eps x^T S x = 1/2 x^T P x + q^T x + const."""
+    S = jnp.asarray(spec.S_diag)
+    P = W.T @ W + spec.eps * jnp.diag(S)
+    q = W.T @ (e - W @ lam)
+    return P, q
+
+
+def solve_box_qp_jax(P, q, lb, ub):
+    """min 1/2 x^T P x + q^T x s.t. lb <= x <= ub (P symmetric positive definite, n <= 8;
+    lb = ub fixes a component; infinite bounds allowed). Exact: every pattern of
+    lower / free / upper components gives a candidate (the stationary point on that face);
+    the feasible candidate of least objective is the minimiser of the convex QP.
+    Returns (x, ok); ok is False when no candidate is feasible."""
+    n = q.shape[0]
+    patterns = np.array(list(itertools.product((0, 1, 2), repeat=n)), dtype=np.int32)  # 0 lo, 1 free, 2 up
+    scale = jnp.maximum(jnp.max(jnp.abs(jnp.where(jnp.isfinite(lb), lb, 0.0))),
+                        jnp.max(jnp.abs(jnp.where(jnp.isfinite(ub), ub, 0.0)))) + 1.0
+
+    def candidate(pat):
+        free = pat == 1
+        fixed = jnp.where(pat == 0, lb, ub)
+        finite = jnp.all(free | jnp.isfinite(fixed))
+        fixed = jnp.where(free, 0.0, jnp.where(jnp.isfinite(fixed), fixed, 0.0))
+        M = jnp.where(free[:, None] & free[None, :], P, jnp.eye(n))
+        rhs = jnp.where(free, -(q + P @ fixed), fixed)
+        x = jnp.linalg.solve(M, rhs)
+        tol = 1e-10 * scale
+        feasible = finite & jnp.all(x >= lb - tol) & jnp.all(x <= ub + tol) & jnp.all(jnp.isfinite(x))
+        return x, feasible, 0.5 * x @ P @ x + q @ x
+
+    xs, feasible, obj = jax.vmap(candidate)(jnp.asarray(patterns))
+    best = jnp.argmin(jnp.where(feasible, obj, jnp.inf))
+    return jnp.clip(xs[best], lb, ub), feasible[best]
+
+
+def _clarabel_host(P, q, lb, ub):
+    import qpsolvers
+    import scipy.sparse as sp
+    P, q, lb, ub = (np.asarray(a, float) for a in (P, q, lb, ub))
+    fixed = lb == ub
+    n = len(q)
+    A = sp.csc_matrix(np.eye(n)[fixed]) if fixed.any() else None
+    b = lb[fixed] if fixed.any() else None
+    lo = np.where(fixed, -np.inf, lb)
+    hi = np.where(fixed, np.inf, ub)
+    # Clarabel is an interior-point method: tighten its tolerances for the 1e-6 agreement
+    x = qpsolvers.solve_qp(sp.csc_matrix(0.5 * (P + P.T)), q, A=A, b=b, lb=lo, ub=hi, solver="clarabel",
+                           tol_gap_abs=1e-12, tol_gap_rel=1e-12, tol_feas=1e-12, verbose=False)
+    if x is None or not np.all(np.isfinite(x)):
+        return np.full(n, np.nan), np.array(False)
+    return np.asarray(x, float), np.array(True)
+
+
+def solve_box_qp_clarabel(P, q, lb, ub):
+    """The same QP through qpsolvers' Clarabel backend (host callback); (x, ok)."""
+    out = (jax.ShapeDtypeStruct(q.shape, q.dtype), jax.ShapeDtypeStruct((), bool))
+    return jax.pure_callback(_clarabel_host, out, P, q, lb, ub, vmap_method="sequential")
+
+
+def solve_box_qp(P, q, lb, ub, backend: str):
+    if backend == "clarabel":
+        return solve_box_qp_clarabel(P, q, lb, ub)
+    if backend == "jax":
+        return solve_box_qp_jax(P, q, lb, ub)
+    raise ValueError(f"unknown QP backend {backend!r}; choose one of {QP_BACKENDS}")
+
+
+def _bounds(spec: InverseSpec, known_values):
+    """lb, ub (n_act,) with the known actuators pinned to their values (lb = ub)."""
+    known = np.array(spec.known)
+    vals = jnp.zeros(spec.n).at[np.flatnonzero(known)].set(known_values)
+    lb = jnp.where(known, vals, jnp.asarray(spec.lower))
+    ub = jnp.where(known, vals, jnp.asarray(spec.upper))
+    return lb, ub
+
+
+# ---------------------------------------------------------------- the estimator
+
+
+@partial(jax.jit, static_argnums=(1,))
+def estimate_jit(model: Model, spec: InverseSpec, params: Params, target, known_values, u0, lam0) -> EstimateResult:
+    """One frame (jitted; see `estimate`): Gauss-Newton QP iterations from (u0, lam0)."""
+    lb, ub = _bounds(spec, known_values)
+    in_range = jnp.all(jnp.isfinite(target)) & jnp.all(jnp.isfinite(known_values)) & jnp.all(
+        (known_values >= jnp.asarray(spec.lower)[np.array(spec.known)]) &
+        (known_values <= jnp.asarray(spec.upper)[np.array(spec.known)]))
+    rest = readout(model, spec, jnp.zeros_like(model.nodes))
+    tol = spec.gn_rtol * (jnp.linalg.norm(target - rest) + 1e-9)
+    lam_start = jnp.clip(lam0, lb, ub)
+
+    def body(c):
+        u, lam, k, status, _ = c
+        p = with_actuation(model, spec, params, lam)
+        res = fsolver._solve(model, p, u, spec.newton)
+        # a warm start far from the new state can defeat Newton: retry from rest (load-stepped)
+        res = jax.lax.cond(res.converged, lambda: res,
+                           lambda: fsolver._solve(model, p, jnp.zeros_like(u), spec.newton))
+        d, W, X = effector_response(model, spec, p, res.u)
+        e = d - target
+        P, q = qp_objective_terms(spec, W, e, lam)
+        x, ok = solve_box_qp(P, q, lb, ub, spec.qp)
+        x = jnp.where(np.array(spec.known), lb, x)  # equalities exactly (an interior point meets them to ~1e-12)
+        step = jnp.linalg.norm(W @ (x - lam))
+        status = jnp.where(~res.converged, EQUILIBRIUM_FAILED,
+                           jnp.where(~ok, QP_FAILED, jnp.where(step <= tol, CONVERGED,
+                                                               jnp.where(k + 1 >= spec.max_gn_iters, MAX_ITERATIONS, -1))))
+        # only a running frame takes the QP step (a stopped one keeps lam with its
+        # equilibrium); the next Newton solve starts from the first-order prediction
+        running = status == -1
+        lam_next = jnp.where(running, x, lam)
+        u_next = jnp.where(running, res.u + X @ (x - lam), res.u)
+        return u_next, lam_next, k + 1, status, e
+
+    m = rest.shape[0]
+    init = (u0, lam_start, 0, jnp.where(in_range, -1, BAD_INPUT), jnp.full(m, jnp.nan))
+    u, lam, k, status, e = jax.lax.while_loop(lambda c: c[3] == -1, body, init)
+    # the converged lam satisfies the QP's fixed point: its equilibrium u and residual e match
+    markers = effector_positions(model, full_displacement(model, u), "markers")
+    return EstimateResult(lam, u, markers, e, k, status)
+
+
+def validate_frame(model: Model, spec: InverseSpec, target, known_values):
+    """Clear errors for a frame before it reaches the jitted estimator (shapes, NaN, range)."""
+    m = _readout_size(model, spec)
+    target = np.asarray(target, float)
+    known_values = np.asarray(known_values, float).reshape(-1)
+    n_known = sum(spec.known)
+    if target.shape != (m,):
+        raise ValueError(f"targets must have shape ({m},) for effector {spec.effector!r} ({spec.readout}), "
+                         f"got {target.shape}")
+    if known_values.shape != (n_known,):
+        raise ValueError(f"known actuation must have shape ({n_known},) for "
+                         f"{[a for a, k in zip(spec.actuators, spec.known) if k]}, got {known_values.shape}")
+    if not np.all(np.isfinite(target)):
+        raise ValueError(f"targets contain NaN or infinite values at {np.flatnonzero(~np.isfinite(target)).tolist()}")
+    for a, v, lo, hi in zip([a for a, k in zip(spec.actuators, spec.known) if k], known_values,
+                            np.array(spec.lower)[list(spec.known)], np.array(spec.upper)[list(spec.known)]):
+        if not (lo <= v <= hi):
+            raise ValueError(f"known {a} = {v:g} outside its allowed range [{lo:g}, {hi:g}] (Pa or N)")
+    return target, known_values
+
+
+def _readout_size(model, spec):
+    k = model.effectors[spec.effector][0].shape[0]
+    return k if spec.readout == "angles" else 2 * k
+
+
+def estimate(model: Model, spec: InverseSpec, params: Params, target, known_values=(), previous: EstimateResult | None = None,
+             check: bool = True) -> EstimateResult:
+    """Estimate one frame: shape targets (m,) and known actuation -> actuation, shape.
+
+    target: readout values (angles [rad] or flattened (x, z) positions [m]); known_values:
+    the known actuators' values in spec order (e.g. the pressure [Pa]); previous: the last
+    frame's result (warm start of u and lam). Raises ValueError on bad input (check=True);
+    otherwise bad input gives status BAD_INPUT. A result whose status is not CONVERGED is
+    not an estimate: the caller must look at `status`.
+    """
+    if check:
+        target, known_values = validate_frame(model, spec, target, known_values)
+    dtype = jnp.result_type(float)
+    params = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), params)
+    if previous is None:
+        u0, lam0 = jnp.zeros(model.static.n_free, dtype), actuation_of(model, spec, params)
+    else:
+        u0, lam0 = previous.u, previous.lam
+    return estimate_jit(model, spec, params, jnp.asarray(target, dtype), jnp.asarray(known_values, dtype).reshape(-1),
+                        u0, lam0)
+
+
+def estimate_sequence(model, spec, params, targets, known_values, progress: bool = True) -> list[EstimateResult]:
+    """Run `estimate` over frames (T, m) / (T, n_known), each warm-started from the last."""
+    from tqdm import tqdm
+    out, prev = [], None
+    for t in tqdm(range(len(targets)), disable=not progress, desc="estimate", unit="frame"):
+        prev = estimate(model, spec, params, targets[t], known_values[t], previous=prev)
+        out.append(prev)
+    return out
+
+
+# ---------------------------------------------------------------- the differentiable estimator
+
+
+def estimator_objective(model, spec, params, target, lam, u0):
+    """Phi(lam) = 1/2 ||delta_e(u*(lam)) - target||^2 + 1/2 eps lam^T S lam (differentiable in
+    lam, params and target through the implicit equilibrium)."""
+    res = fsolver._solve(model, with_actuation(model, spec, params, lam), jax.lax.stop_gradient(u0), spec.newton)
+    e = readout(model, spec, full_displacement(model, res.u)) - target
+    return 0.5 * e @ e + 0.5 * spec.eps * lam @ (jnp.asarray(spec.S_diag) * lam)
+
+
+def differentiable_estimate(model: Model, spec: InverseSpec, params: Params, target, known_values,
+                            previous: EstimateResult | None = None):
+    """(lam*, U (n_nodes, 3)) differentiable in params (E, scale, ...), targets and known values.
+
+    The estimate itself runs without tracing derivatives; derivatives come from the exact
+    optimality conditions at the converged point: on the free set F (unknown actuators not at
+    a bound) grad_F Phi(lam*, theta, target) = 0, so d lam*_F = -H_FF^-1 d(grad_F Phi) with H
+    the exact Hessian of Phi (second derivatives through the implicit equilibrium); known
+    actuators follow their given values, bound-active ones stay (not differentiable where a
+    bound is weakly active). Implemented as one Newton correction whose value is lam* and
+    whose derivative is the implicit one.
+    """
+    sg = jax.lax.stop_gradient
+    res = estimate(model, spec, sg(params), sg(target), sg(known_values), previous=previous, check=False)
+    lam, U = _implicit_estimate(model, spec, params, jnp.asarray(target), jnp.asarray(known_values).reshape(-1),
+                                res.u, res.lam)
+    return lam, U, res
+
+
+@partial(jax.jit, static_argnums=(1,))
+def _implicit_estimate(model, spec, params, target, known_values, u_star, lam_star):
+    sg = jax.lax.stop_gradient
+    lam_star = sg(lam_star)
+    lb, ub = _bounds(spec, sg(known_values))
+    free = ~np.array(spec.known) & (lam_star > lb) & (lam_star < ub)
+    grad = lambda lam, p, t: jax.grad(estimator_objective, argnums=4)(model, spec, p, t, lam, u_star)
+    H = sg(jax.jacfwd(grad)(lam_star, params, target))
+    H_ff = jnp.where(free[:, None] & free[None, :], H, jnp.eye(spec.n))
+    g = jnp.where(free, grad(lam_star, params, target), 0.0)
+    lam = lam_star - jnp.linalg.solve(H_ff, g)
+    known = np.array(spec.known)
+    lam = jnp.where(known, jnp.zeros(spec.n).at[np.flatnonzero(known)].set(known_values), lam)
+    eq = fsolver._solve(model, with_actuation(model, spec, params, lam), u_star, spec.newton)
+    return lam, full_displacement(model, eq.u)

@@ -1,0 +1,113 @@
+"""The inverse problem: round trips, QP backends, equalities and bounds, bad input, implicit
+derivatives of the estimator (central differences, float64)."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import fem_jax as fj
+from fem_jax import devices as dv
+from fem_jax import inverse as inv
+
+
+@pytest.fixture(scope="module")
+def finger_case(small_finger):
+    p = fj.make_params(small_finger, E=1.37e6, nu=0.45)
+    spec = dv.finger_spec(small_finger, p, pad="x20mm")
+    return small_finger, p, spec
+
+
+def _forward(model, params):
+    res, U = fj.solve_full(model, params)
+    assert bool(res.converged)
+    return U
+
+
+@pytest.mark.parametrize("qp", ["clarabel", "jax"])
+def test_finger_round_trip_recovers_force_and_markers(finger_case, qp):
+    model, p, spec = finger_case
+    spec = inv.InverseSpec(**{**spec.__dict__, "qp": qp})
+    truth = p._replace(pressure=jnp.asarray(12e3), forces=jnp.array([3.0]))
+    U = _forward(model, truth)
+    est = inv.estimate(model, spec, p, inv.readout(model, spec, U), [12e3])
+    assert int(est.status) == inv.CONVERGED
+    assert float(est.lam[0]) == 12e3  # the pressure equality holds exactly
+    assert abs(float(est.lam[1]) - 3.0) < 1e-3 * 3.0
+    length = float(np.ptp(np.asarray(model.nodes)[:, 0]))
+    err = np.linalg.norm(np.asarray(est.markers - fj.effector_positions(model, U, "markers")), axis=1)
+    assert err.max() < 1e-3 * length
+
+
+def test_force_bound_is_never_violated(finger_case):
+    model, p, spec = finger_case
+    # a shape that needs more force than allowed: the force stops at its bound
+    U = _forward(model, p._replace(pressure=jnp.asarray(5e3), forces=jnp.array([2.0 * dv.FINGER_MAX_FORCE])))
+    for qp in ("clarabel", "jax"):
+        s = inv.InverseSpec(**{**spec.__dict__, "qp": qp})
+        est = inv.estimate(model, s, p, inv.readout(model, s, U), [5e3])
+        assert int(est.status) == inv.CONVERGED
+        assert float(est.lam[1]) <= dv.FINGER_MAX_FORCE + 1e-9
+        assert np.isclose(float(est.lam[1]), dv.FINGER_MAX_FORCE, rtol=1e-6)
+        assert float(est.lam[0]) == 5e3
+
+
+def test_jax_qp_matches_clarabel_on_random_instances():
+    rng = np.random.default_rng(3)
+    active = 0
+    for trial in range(40):
+        n = int(rng.integers(1, 7))
+        A = rng.standard_normal((n + 3, n))
+        P = A.T @ A + 1e-3 * np.eye(n)
+        q = 3 * rng.standard_normal(n)
+        lb, ub = -rng.uniform(0.1, 1.0, n), rng.uniform(0.1, 1.0, n)
+        if n > 1 and trial % 3 == 0:
+            lb[0] = ub[0] = 0.3  # a known component (equality)
+        x_jax, ok_jax = inv.solve_box_qp_jax(jnp.asarray(P), jnp.asarray(q), jnp.asarray(lb), jnp.asarray(ub))
+        x_cl, ok_cl = inv._clarabel_host(P, q, lb, ub)
+        assert bool(ok_jax) and bool(ok_cl)
+        assert np.all(np.asarray(x_jax) >= lb - 1e-12) and np.all(np.asarray(x_jax) <= ub + 1e-12)
+        assert np.max(np.abs(np.asarray(x_jax) - x_cl)) < 1e-6, (trial, x_jax, x_cl)
+        active += int(np.sum(np.isclose(np.asarray(x_jax), lb) | np.isclose(np.asarray(x_jax), ub)))
+    assert active > 20  # the instances do exercise active bounds
+
+
+def test_bad_input_gives_clear_errors(finger_case):
+    model, p, spec = finger_case
+    m = 2 * len(model.static.mesh.point_sets["sensor"])
+    with pytest.raises(ValueError, match="shape"):
+        inv.estimate(model, spec, p, np.zeros(m + 1), [1e3])
+    with pytest.raises(ValueError, match="NaN"):
+        inv.estimate(model, spec, p, np.full(m, np.nan), [1e3])
+    with pytest.raises(ValueError, match="outside its allowed range"):
+        inv.estimate(model, spec, p, np.zeros(m), [1e9])
+    with pytest.raises(ValueError, match="known actuation"):
+        inv.estimate(model, spec, p, np.zeros(m), [1e3, 2.0])
+    # unchecked, the jitted estimator reports it as a status instead of estimating
+    est = inv.estimate(model, spec, p, np.full(m, np.nan), [1e3], check=False)
+    assert int(est.status) == inv.BAD_INPUT
+
+
+def test_differentiable_estimate_matches_central_differences(finger_case):
+    model, p, spec = finger_case
+    truth = p._replace(pressure=jnp.asarray(10e3), forces=jnp.array([2.0]))
+    U = _forward(model, truth)
+    target = inv.readout(model, spec, U) + 1e-5 * jnp.sin(jnp.arange(2 * 3.0))  # not exactly reachable
+    known = jnp.array([10e3])
+
+    def outputs(E, scale, tgt):
+        lam, Ue, _ = inv.differentiable_estimate(model, spec, p._replace(E=E, scale=scale), tgt, known)
+        return lam[1] + 50.0 * fj.effector_positions(model, Ue, "tip")[0, 2]
+
+    E0, s0 = jnp.asarray(1.37e6), jnp.asarray(1.1)
+    g = jax.grad(outputs, argnums=(0, 1, 2))(E0, s0, target)
+    f = lambda E, s, t: float(outputs(E, s, t))
+    for i, (x0, h) in enumerate([(E0, 1e-4 * 1.37e6), (s0, 1e-4)]):
+        args = [E0, s0, target]
+        up, dn = list(args), list(args)
+        up[i], dn[i] = x0 + h, x0 - h
+        fd = (f(*up) - f(*dn)) / (2 * h)
+        assert abs(float(g[i]) - fd) <= 1e-5 * abs(fd), (i, float(g[i]), fd)
+    d = jnp.zeros_like(target).at[1].set(1.0)
+    h = 1e-6
+    fd = (f(E0, s0, target + h * d) - f(E0, s0, target - h * d)) / (2 * h)
+    assert abs(float(g[2] @ d) - fd) <= 1e-5 * abs(fd), (float(g[2] @ d), fd)
