@@ -114,15 +114,13 @@ def readout(model: Model, spec: InverseSpec, U: jax.Array) -> jax.Array:
 
 def effector_response(model: Model, spec: InverseSpec, params: Params, u: jax.Array):
     """(readout (m,), W (m, n_act), X (n_free, n_act)) at the equilibrium u of params:
-    X = du*/dlam = K^-1 H_f^T and W = H_e X by forward-mode implicit derivatives, all actuator
-    columns batched on one factorisation of K(u)."""
-    def delta(lam):
-        res = fsolver._solve(model, with_actuation(model, spec, params, lam), u, spec.newton)
-        d = readout(model, spec, full_displacement(model, res.u))
-        return (d, res.u), d
-
-    (W, X), d = jax.jacfwd(delta, has_aux=True)(actuation_of(model, spec, params))
-    return d, W, X
+    X = du*/dlam = K^-1 H_f^T with H_f^T = -dr/dlam (one factorisation of K(u), one back-solve
+    per actuator column) and W = H_e X (H_e = d readout / du)."""
+    lam0 = actuation_of(model, spec, params)
+    dr = jax.jacfwd(lambda l: fsolver.residual(model, u, with_actuation(model, spec, params, l)))(lam0)
+    X = fsolver.tangent_solve(model, u, params, -dr, spec.newton.linear_solver)
+    d, H_e = jax.linearize(lambda w: readout(model, spec, full_displacement(model, w)), u)
+    return d, jax.vmap(H_e, in_axes=1, out_axes=1)(X), X
 
 
 def actuation_of(model: Model, spec: InverseSpec, params: Params) -> jax.Array:
@@ -208,18 +206,24 @@ def _clarabel_host(P, q, lb, ub):
     import qpsolvers
     import scipy.sparse as sp
     P, q, lb, ub = (np.asarray(a, float) for a in (P, q, lb, ub))
-    fixed = lb == ub
     n = len(q)
+    # the QP is badly scaled in SI units (P ~ 1e-6 m^2/N^2, Pa next to N): Clarabel's gap and
+    # feasibility tolerances are absolute-ish, so solve it in y = x / D with unit diagonal and
+    # a unit objective scale -- the same minimiser, to the interior point's full accuracy
+    D = 1.0 / np.sqrt(np.maximum(np.diag(P), 1e-300))
+    Ps = D[:, None] * P * D[None, :]
+    c = np.max(np.abs(Ps))
+    Ps, qs = 0.5 * (Ps + Ps.T) / c, D * q / c
+    lo, hi = lb / D, ub / D
+    fixed = lb == ub
     A = sp.csc_matrix(np.eye(n)[fixed]) if fixed.any() else None
-    b = lb[fixed] if fixed.any() else None
-    lo = np.where(fixed, -np.inf, lb)
-    hi = np.where(fixed, np.inf, ub)
-    # Clarabel is an interior-point method: tighten its tolerances for the 1e-6 agreement
-    x = qpsolvers.solve_qp(sp.csc_matrix(0.5 * (P + P.T)), q, A=A, b=b, lb=lo, ub=hi, solver="clarabel",
+    b = lo[fixed] if fixed.any() else None
+    lo, hi = np.where(fixed, -np.inf, lo), np.where(fixed, np.inf, hi)
+    y = qpsolvers.solve_qp(sp.csc_matrix(Ps), qs, A=A, b=b, lb=lo, ub=hi, solver="clarabel",
                            tol_gap_abs=1e-12, tol_gap_rel=1e-12, tol_feas=1e-12, verbose=False)
-    if x is None or not np.all(np.isfinite(x)):
+    if y is None or not np.all(np.isfinite(y)):
         return np.full(n, np.nan), np.array(False)
-    return np.asarray(x, float), np.array(True)
+    return np.clip(D * np.asarray(y, float), lb, ub), np.array(True)
 
 
 def solve_box_qp_clarabel(P, q, lb, ub):

@@ -89,6 +89,9 @@ def test_bad_input_gives_clear_errors(finger_case):
 
 def test_differentiable_estimate_matches_central_differences(finger_case):
     model, p, spec = finger_case
+    # converge the estimate far below the FD error so the check measures the derivative
+    spec = inv.InverseSpec(**{**spec.__dict__, "gn_rtol": 1e-11,
+                              "newton": fj.NewtonOptions(rtol=1e-13, stall_rtol=1e-9)})
     truth = p._replace(pressure=jnp.asarray(10e3), forces=jnp.array([2.0]))
     U = _forward(model, truth)
     target = inv.readout(model, spec, U) + 1e-5 * jnp.sin(jnp.arange(2 * 3.0))  # not exactly reachable
@@ -101,13 +104,14 @@ def test_differentiable_estimate_matches_central_differences(finger_case):
     E0, s0 = jnp.asarray(1.37e6), jnp.asarray(1.1)
     g = jax.grad(outputs, argnums=(0, 1, 2))(E0, s0, target)
     f = lambda E, s, t: float(outputs(E, s, t))
-    for i, (x0, h) in enumerate([(E0, 1e-4 * 1.37e6), (s0, 1e-4)]):
-        args = [E0, s0, target]
-        up, dn = list(args), list(args)
-        up[i], dn[i] = x0 + h, x0 - h
-        fd = (f(*up) - f(*dn)) / (2 * h)
-        assert abs(float(g[i]) - fd) <= 1e-5 * abs(fd), (i, float(g[i]), fd)
+
+    def central(shift, h):  # Richardson-extrapolated central difference, O(h^4)
+        c = lambda k: (f(*shift(k)) - f(*shift(-k))) / (2 * k)
+        return (4 * c(h / 2) - c(h)) / 3
+
+    fd_E = central(lambda k: (E0 + k, s0, target), 1e-3 * 1.37e6)
+    fd_s = central(lambda k: (E0, s0 + k, target), 1e-3)
     d = jnp.zeros_like(target).at[1].set(1.0)
-    h = 1e-6
-    fd = (f(E0, s0, target + h * d) - f(E0, s0, target - h * d)) / (2 * h)
-    assert abs(float(g[2] @ d) - fd) <= 1e-5 * abs(fd), (float(g[2] @ d), fd)
+    fd_t = central(lambda k: (E0, s0, target + k * d), 1e-5)
+    for name, analytic, fd in [("E", float(g[0]), fd_E), ("scale", float(g[1]), fd_s), ("target", float(g[2] @ d), fd_t)]:
+        assert abs(analytic - fd) <= 1e-5 * abs(fd), (name, analytic, fd)

@@ -1,0 +1,152 @@
+"""Benchmark of the per-frame estimator on a smoothly varying sequence of each device.
+
+    python -m experiments.bench_estimate [--frames 300] [--qp clarabel] [--devices strip finger]
+
+Ground truth comes from the forward model on the same mesh: the finger under a pressure ramp
+(0 -> 1.5 kPa x pressure scale) with a contact force rising to 5 N and back at its mid pad; the
+strip pushed by two forces at points that are *not* the estimator's six pads (x = 50 mm and
+100 mm, on the opposite face, so both signs occur). Prints one JSON object per device:
+device, dofs, estimate_hz (frames per second after warm-up, QP included), gauss_newton_iters
+(median per frame), tip_error_pct (mean tip-marker error / tip distance to the base point),
+force_error_pct (finger: mean |F_est - F| / 5 N), w_condition (cond W at the last frame),
+qp_backend, frames, status counts, and a profile of one frame's parts (ms).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+from tqdm import tqdm  # noqa: E402
+
+import fem_jax as fj  # noqa: E402
+from fem_jax import devices as dv  # noqa: E402
+from fem_jax import inverse as inv  # noqa: E402
+from fem_jax.model import Pad  # noqa: E402
+
+
+def _truth_sequence(model, params_of_frame, frames):
+    """Forward solves along the sequence (warm-started): nodal displacements (T, n_nodes, 3)."""
+    U, u = [], None
+    for k in tqdm(range(frames), desc="ground truth", unit="frame", file=sys.stderr):
+        res = fj.equilibrium(model, params_of_frame(k), u0=u)
+        if not bool(res.converged):
+            raise RuntimeError(f"ground-truth frame {k} did not converge")
+        u = res.u
+        U.append(fj.full_displacement(model, u))
+    return U
+
+
+def _timed_sequence(model, spec, params, targets, known):
+    inv.estimate(model, spec, params, targets[0], known[0])  # warm-up compile
+    results, prev = [], None
+    t = time.perf_counter()
+    for k in tqdm(range(len(targets)), desc="estimate", unit="frame", file=sys.stderr):
+        prev = inv.estimate(model, spec, params, targets[k], known[k], previous=prev)
+        prev.u.block_until_ready()
+        results.append(prev)
+    return results, time.perf_counter() - t
+
+
+def _profile(model, spec, params, u):
+    """Milliseconds of one frame's parts at state u: tangent assembly, one factorisation +
+    solve, W (factorisation + back-solves), the QP."""
+    from fem_jax import linsolve
+    ms = lambda f: (f(), 1e3 * min(_t(f) for _ in range(3)))[1]
+    K = jax.jit(lambda u: fj.tangent_values(model, u, params))
+    S = jax.jit(lambda k, b: linsolve.solve(model.static, k, b))
+    Wf = jax.jit(lambda u: inv.effector_response(model, spec, params, u)[1])
+    d, W, _ = inv._response_jit(model, spec, params, u)
+    P, q = inv.qp_objective_terms(spec, W, jnp.zeros_like(d), inv.actuation_of(model, spec, params))
+    lb, ub = jnp.asarray(spec.lower), jnp.asarray(spec.upper)
+    k = K(u)
+    return dict(tangent_ms=round(ms(lambda: K(u).block_until_ready()), 2),
+                factor_solve_ms=round(ms(lambda: S(k * (1 + 1e-12 * np.random.rand()), -u).block_until_ready()), 2),
+                W_ms=round(ms(lambda: Wf(u).block_until_ready()), 2),
+                qp_ms=round(ms(lambda: inv.solve_box_qp(P, q, lb, ub, spec.qp)[0].block_until_ready()), 3))
+
+
+def _t(f):
+    t = time.perf_counter()
+    f()
+    return time.perf_counter() - t
+
+
+def _summary(device, model, spec, params, results, wall, U_true, extra=None):
+    tip_true = np.array([np.asarray(fj.effector_positions(model, U, "markers"))[-1] for U in U_true])
+    tip_est = np.array([np.asarray(r.markers)[-1] for r in results])
+    base = np.asarray(model.nodes)[np.asarray(model.static.mesh.node_sets["clamped"])].mean(0)
+    tip_err = np.linalg.norm(tip_est - tip_true, axis=1) / np.linalg.norm(tip_true - base, axis=1)
+    _, W, _ = inv._response_jit(model, spec, inv.with_actuation(model, spec, params, results[-1].lam), results[-1].u)
+    free = ~np.array(spec.known)
+    status = np.array([int(r.status) for r in results])
+    row = dict(device=device, dofs=int(model.static.n_free), estimate_hz=round(len(results) / wall, 2),
+               gauss_newton_iters=float(np.median([int(r.iterations) for r in results])),
+               tip_error_pct=round(100 * float(tip_err.mean()), 4), w_condition=float(np.linalg.cond(np.asarray(W)[:, free])),
+               qp_backend=spec.qp, frames=len(results),
+               status_counts={inv.STATUS_NAMES[s]: int((status == s).sum()) for s in np.unique(status)})
+    row.update(extra or {})
+    return row
+
+
+def bench_finger(frames, qp):
+    model = dv.finger_model()
+    p = fj.make_params(model, **dv.FINGER_MATERIAL)
+    spec = dv.finger_spec(model, p, pad="x42mm", qp=qp)
+    s = np.linspace(0, 1, frames)
+    pressure = 1.5e3 * dv.FINGER_PRESSURE_SCALE * np.minimum(1.0, 3 * s)
+    force = 5.0 * np.clip(np.sin(np.pi * (s - 0.3) / 0.6), 0, None) * (s > 0.3) * (s < 0.9)
+    j = model.static.pad_names.index("x42mm")
+    truth = lambda k: p._replace(pressure=jnp.asarray(pressure[k]), forces=p.forces.at[j].set(force[k]))
+    U_true = _truth_sequence(model, truth, frames)
+    targets = [np.asarray(inv.readout(model, spec, U)) for U in U_true]
+    known = pressure[:, None]
+    results, wall = _timed_sequence(model, spec, p, targets, known)
+    f_est = np.array([float(r.lam[1]) for r in results])
+    row = _summary("finger", model, spec, p, results, wall, U_true,
+                   dict(force_error_pct=round(100 * float(np.mean(np.abs(f_est - force))) / 5.0, 5)))
+    row["profile"] = _profile(model, spec, truth(frames // 2), results[frames // 2].u)
+    return row
+
+
+def bench_strip(frames, qp):
+    g = dv.StripGeometry()
+    extra = (Pad("t50mm", (0.050, g.width / 2, 0.0), (0.0, 0.0, -1.0), g.pad_radius),
+             Pad("t100mm", (0.100, g.width / 2, 0.0), (0.0, 0.0, -1.0), g.pad_radius))
+    model = fj.build_model(dv.strip_mesh(), "neo_hookean", pads=dv.strip_pads(g) + extra)
+    p = fj.make_params(model, **dv.STRIP_MATERIAL)
+    spec = dv.strip_spec(model, p, pads=tuple(n for n in model.static.pad_names if n.startswith("f")), qp=qp)
+    s = np.linspace(0, 2 * np.pi, frames)
+    f_max = 0.5 * dv.strip_nominal_force()
+    a = f_max * np.sin(s)
+    b = -0.6 * f_max * np.sin(2 * s + 0.5)
+    i, k = model.static.pad_names.index("t50mm"), model.static.pad_names.index("t100mm")
+    truth = lambda n: p._replace(forces=p.forces.at[i].set(a[n]).at[k].set(b[n]))
+    U_true = _truth_sequence(model, truth, frames)
+    targets = [np.asarray(inv.readout(model, spec, U)) for U in U_true]
+    results, wall = _timed_sequence(model, spec, p, targets, np.zeros((frames, 0)))
+    sensed = np.mean([float(np.linalg.norm(np.asarray(r.effector_residual))) for r in results])
+    row = _summary("strip", model, spec, p, results, wall, U_true, dict(sensed_angle_residual_rad=sensed))
+    row["profile"] = _profile(model, spec, truth(frames // 4), results[frames // 4].u)
+    return row
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--frames", type=int, default=300)
+    ap.add_argument("--qp", default="clarabel", choices=inv.QP_BACKENDS)
+    ap.add_argument("--devices", nargs="+", default=["strip", "finger"])
+    a = ap.parse_args(argv)
+    for device in a.devices:
+        row = (bench_strip if device == "strip" else bench_finger)(a.frames, a.qp)
+        print(json.dumps(row), flush=True)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
