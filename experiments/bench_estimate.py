@@ -4,8 +4,9 @@
 
 Ground truth comes from the forward model on the same mesh: the finger under a pressure ramp
 (0 -> 1.5 kPa x pressure scale) with a contact force rising to 5 N and back at its mid pad; the
-strip pushed by two forces at points that are *not* the estimator's six pads (x = 50 mm and
-100 mm, on the opposite face, so both signs occur). Prints one JSON object per device:
+strip pushed by two forces at points that are *not* the estimator's pads (x = 50 mm and
+100 mm, on the opposite face, so both signs occur); the estimator uses the well-posed five of
+the paper's six pads (devices.STRIP_WELL_POSED_PADS; the six's condition is reported too). Prints one JSON object per device:
 device, dofs, estimate_hz (frames per second after warm-up, QP included), gauss_newton_iters
 (median per frame), tip_error_pct (mean tip-marker error / tip distance to the base point),
 force_error_pct (finger: mean |F_est - F| / 5 N), w_condition (cond W at the last frame),
@@ -121,7 +122,9 @@ def bench_strip(frames, qp):
              Pad("t100mm", (0.100, g.width / 2, 0.0), (0.0, 0.0, -1.0), g.pad_radius))
     model = fj.build_model(dv.strip_mesh(), "neo_hookean", pads=dv.strip_pads(g) + extra)
     p = fj.make_params(model, **dv.STRIP_MATERIAL)
-    spec = dv.strip_spec(model, p, pads=tuple(n for n in model.static.pad_names if n.startswith("f")), qp=qp)
+    spec = dv.strip_spec(model, p, qp=qp)  # the well-posed five of the paper's six pads
+    six = dv.strip_spec(model, p, pads=tuple(n for n in model.static.pad_names if n.startswith("f")), qp=qp)
+    _, W6, _ = inv._response_jit(model, six, p, jnp.zeros(model.static.n_free))
     s = np.linspace(0, 2 * np.pi, frames)
     f_max = 0.5 * dv.strip_nominal_force()
     a = f_max * np.sin(s)
@@ -132,7 +135,9 @@ def bench_strip(frames, qp):
     targets = [np.asarray(inv.readout(model, spec, U)) for U in U_true]
     results, wall = _timed_sequence(model, spec, p, targets, np.zeros((frames, 0)))
     sensed = np.mean([float(np.linalg.norm(np.asarray(r.effector_residual))) for r in results])
-    row = _summary("strip", model, spec, p, results, wall, U_true, dict(sensed_angle_residual_rad=sensed))
+    row = _summary("strip", model, spec, p, results, wall, U_true,
+                   dict(sensed_angle_residual_rad=sensed, actuators=list(spec.actuators),
+                        w_condition_six_pads_at_rest=float(np.linalg.cond(np.asarray(W6)))))
     row["profile"] = _profile(model, spec, truth(frames // 4), results[frames // 4].u)
     return row
 

@@ -236,12 +236,22 @@ def finger_spec(model: Model, params: Params, pad: str = "x42mm", eps: float = 1
                      (FINGER_MAX_PRESSURE, FINGER_MAX_FORCE), "sensor", "positions", eps=eps, **kw)
 
 
+# Identifiability (README): with the sensor over 0-80 mm, forces at 78, 98 and 118 mm all bend
+# the sensed part with moments linear along it, so one combination of the three (weights
+# 0.30, -0.80, 0.52) is invisible: the column-normalised W0 of the paper's six pads has singular
+# values 2.4, 0.31, 0.081, 0.025, 0.0065, 2.4e-5 (condition 1e5). Dropping the pad at 98 mm
+# leaves five that the sensor tells apart (condition 342); the six stay available.
+STRIP_WELL_POSED_PADS = ("f0", "f1", "f2", "f3", "f5")
+
+
 def strip_spec(model: Model, params: Params, pads: tuple | None = None, f_max: float = 1.0,
                eps: float = 1e-6, **kw):
-    """The strip's inverse problem: unknown pad forces (default all six, uniformly spaced as
-    in the paper), each within +-f_max [N], from the sensor points' tangent angles."""
+    """The strip's inverse problem: unknown pad forces, each within +-f_max [N], from the sensor
+    points' tangent angles. pads: default STRIP_WELL_POSED_PADS (18, 38, 58, 78, 118 mm); pass
+    the six of strip_pads() for the paper's set (rank-deficient: the regulariser splits the
+    invisible combination)."""
     from .inverse import make_spec
-    pads = tuple(pads or model.static.pad_names)
+    pads = tuple(pads or STRIP_WELL_POSED_PADS)
     n = len(pads)
     return make_spec(model, params, pads, (False,) * n, (-f_max,) * n, (f_max,) * n, "sensor", "angles",
                      eps=eps, **kw)

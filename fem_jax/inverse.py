@@ -112,13 +112,14 @@ def readout(model: Model, spec: InverseSpec, U: jax.Array) -> jax.Array:
     raise ValueError(f"unknown readout {spec.readout!r}; 'angles' or 'positions'")
 
 
-def effector_response(model: Model, spec: InverseSpec, params: Params, u: jax.Array):
+def effector_response(model: Model, spec: InverseSpec, params: Params, u: jax.Array, K=None):
     """(readout (m,), W (m, n_act), X (n_free, n_act)) at the equilibrium u of params:
     X = du*/dlam = K^-1 H_f^T with H_f^T = -dr/dlam (one factorisation of K(u), one back-solve
-    per actuator column) and W = H_e X (H_e = d readout / du)."""
+    per actuator column) and W = H_e X (H_e = d readout / du). K: the tangent's CSC data at u
+    when already assembled."""
     lam0 = actuation_of(model, spec, params)
     dr = jax.jacfwd(lambda l: fsolver.residual(model, u, with_actuation(model, spec, params, l)))(lam0)
-    X = fsolver.tangent_solve(model, u, params, -dr, spec.newton.linear_solver)
+    X = fsolver.tangent_solve(model, u, params, -dr, spec.newton.linear_solver, K=K)
     d, H_e = jax.linearize(lambda w: readout(model, spec, full_displacement(model, w)), u)
     return d, jax.vmap(H_e, in_axes=1, out_axes=1)(X), X
 
@@ -252,6 +253,28 @@ def _bounds(spec: InverseSpec, known_values):
 # ---------------------------------------------------------------- the estimator
 
 
+def chord_equilibrium(model: Model, params: Params, u: jax.Array, K: jax.Array,
+                      opts: fsolver.NewtonOptions, max_steps: int = 12):
+    """Equilibrium by chord (modified Newton) steps u <- u - K^-1 r(u) with a fixed tangent K
+    (CSC data) whose factorisation the linear solver keeps: each step is a residual and a
+    back-solve. Converges linearly when u starts close (a predicted state); returns (u, ok)
+    with ok when ||r|| <= opts.rtol ||f_ext|| within max_steps."""
+    tol = opts.rtol * jnp.linalg.norm(fsolver.residual(model, jnp.zeros_like(u), params))
+
+    def cond(c):
+        _, r, k = c
+        rn = jnp.linalg.norm(r)
+        return (rn > tol) & (k < max_steps) & jnp.isfinite(rn)
+
+    def body(c):
+        u, r, k = c
+        u = u - fsolver.linsolve.solve(model.static, K, r, method=opts.linear_solver)
+        return u, fsolver.residual(model, u, params), k + 1
+
+    u, r, _ = jax.lax.while_loop(cond, body, (u, fsolver.residual(model, u, params), 0))
+    return u, jnp.linalg.norm(r) <= tol
+
+
 @partial(jax.jit, static_argnums=(1,))
 def estimate_jit(model: Model, spec: InverseSpec, params: Params, target, known_values, u0, lam0) -> EstimateResult:
     """One frame (jitted; see `estimate`): Gauss-Newton QP iterations from (u0, lam0)."""
@@ -264,13 +287,17 @@ def estimate_jit(model: Model, spec: InverseSpec, params: Params, target, known_
     lam_start = jnp.clip(lam0, lb, ub)
 
     def body(c):
-        u, lam, k, status, _ = c
+        u, lam, k, status, _, K_last = c
         p = with_actuation(model, spec, params, lam)
-        res = fsolver._solve(model, p, u, spec.newton)
-        # a warm start far from the new state can defeat Newton: retry from rest (load-stepped)
+        # re-equilibrate from the predicted state by chord steps on the last factorised
+        # tangent (back-solves only); full Newton if they stall, then from rest (load-stepped)
+        u_eq, ok_eq = chord_equilibrium(model, p, u, K_last, spec.newton)
+        res = jax.lax.cond(ok_eq, lambda: fsolver.EquilibriumResult(u_eq, 0, 0.0, True, 1.0),
+                           lambda: fsolver._solve(model, p, u, spec.newton))
         res = jax.lax.cond(res.converged, lambda: res,
                            lambda: fsolver._solve(model, p, jnp.zeros_like(u), spec.newton))
-        d, W, X = effector_response(model, spec, p, res.u)
+        K = fsolver.tangent_values(model, res.u, p)
+        d, W, X = effector_response(model, spec, p, res.u, K)
         e = d - target
         P, q = qp_objective_terms(spec, W, e, lam)
         x, ok = solve_box_qp(P, q, lb, ub, spec.qp)
@@ -284,11 +311,12 @@ def estimate_jit(model: Model, spec: InverseSpec, params: Params, target, known_
         running = status == -1
         lam_next = jnp.where(running, x, lam)
         u_next = jnp.where(running, res.u + X @ (x - lam), res.u)
-        return u_next, lam_next, k + 1, status, e
+        return u_next, lam_next, k + 1, status, e, K
 
     m = rest.shape[0]
-    init = (u0, lam_start, 0, jnp.where(in_range, -1, BAD_INPUT), jnp.full(m, jnp.nan))
-    u, lam, k, status, e = jax.lax.while_loop(lambda c: c[3] == -1, body, init)
+    K0 = fsolver.tangent_values(model, u0, with_actuation(model, spec, params, lam_start))
+    init = (u0, lam_start, 0, jnp.where(in_range, -1, BAD_INPUT), jnp.full(m, jnp.nan), K0)
+    u, lam, k, status, e, _ = jax.lax.while_loop(lambda c: c[3] == -1, body, init)
     # the converged lam satisfies the QP's fixed point: its equilibrium u and residual e match
     markers = effector_positions(model, full_displacement(model, u), "markers")
     return EstimateResult(lam, u, markers, e, k, status)

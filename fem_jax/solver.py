@@ -174,12 +174,12 @@ def _newton(model: Model, params: Params, u0: jax.Array, opts: NewtonOptions) ->
 
 
 def tangent_solve(model: Model, u: jax.Array, params: Params, b: jax.Array,
-                  linear_solver: str = linsolve.DEFAULT_SOLVER) -> jax.Array:
+                  linear_solver: str = linsolve.DEFAULT_SOLVER, K: jax.Array | None = None) -> jax.Array:
     """K(u)^-1 b [m] for b (n_free,) or (n_free, k) [N], as a `jax.lax.custom_linear_solve`:
     differentiable in u, params and b in forward and reverse mode (its transpose is the same
     solve, K being symmetric), with the sparse factorisation on the host. Under vmap all
-    right-hand sides share one factorisation."""
-    K = jax.lax.stop_gradient(tangent_values(model, u, params))  # only for the factorisation
+    right-hand sides share one factorisation. K: the tangent's CSC data at u if assembled."""
+    K = jax.lax.stop_gradient(tangent_values(model, u, params) if K is None else K)  # for the factorisation
     matvec = lambda v: jax.jvp(lambda w: residual(model, w, params), (u,), (v,))[1]  # exact K v
     solve = lambda _, rhs: linsolve.solve(model.static, K, rhs, method=linear_solver)
     if b.ndim == 2:

@@ -115,3 +115,46 @@ def test_differentiable_estimate_matches_central_differences(finger_case):
     fd_t = central(lambda k: (E0, s0, target + k * d), 1e-5)
     for name, analytic, fd in [("E", float(g[0]), fd_E), ("scale", float(g[1]), fd_s), ("target", float(g[2] @ d), fd_t)]:
         assert abs(analytic - fd) <= 1e-5 * abs(fd), (name, analytic, fd)
+
+
+def test_strip_round_trip_with_forces_off_the_estimator_pads():
+    """Shapes made by forces at 50 and 100 mm (not among the six pads): the estimate reproduces
+    the sensed angles, the moment along the sensed part and the resultant force; the tip error
+    (beyond the sensor, carried by the mechanics) is reported by bench_estimate, bounded here."""
+    from fem_jax.model import Pad
+    g = dv.StripGeometry()
+    extra = (Pad("t50mm", (0.050, g.width / 2, 0.0), (0.0, 0.0, -1.0), g.pad_radius),
+             Pad("t100mm", (0.100, g.width / 2, 0.0), (0.0, 0.0, -1.0), g.pad_radius))
+    model = fj.build_model(dv.strip_mesh(max_cell=(0.010, 0.005, 0.002)), "neo_hookean", pads=dv.strip_pads(g) + extra)
+    p = fj.make_params(model, **dv.STRIP_MATERIAL)
+    six = tuple(n for n in model.static.pad_names if n.startswith("f"))
+    spec = dv.strip_spec(model, p, pads=six)
+    f_true = {"t50mm": -0.03, "t100mm": 0.02}  # [N] along each pad's direction (+z here)
+    forces = np.zeros(len(model.static.pad_names))
+    for name, f in f_true.items():
+        forces[model.static.pad_names.index(name)] = f
+    U = _forward(model, p._replace(forces=jnp.asarray(forces)))
+    target = inv.readout(model, spec, U)
+    est = inv.estimate(model, spec, p, target, [])
+    assert int(est.status) == inv.CONVERGED
+    assert np.all(np.abs(np.asarray(est.lam)) <= 1.0 + 1e-12)
+    # sensed angles reproduced to a small fraction of the signal
+    assert np.linalg.norm(np.asarray(est.effector_residual)) < 0.02 * np.linalg.norm(np.asarray(target))
+    # the bending moment carried by each sensed 10 mm segment (mean over it, dead loads at
+    # their reference lever arms) and the resultant force: what the sensed curvature fixes
+    x_of = {pd.name: pd.centre[0] for pd in dv.strip_pads(g) + extra}
+    dz_of = {name: float(model.pad_dirs[i, 2]) for i, name in enumerate(model.static.pad_names)}
+    xs = np.linspace(0.0, g.sensor_length, 801)
+
+    def segment_moments(named_forces):
+        M = sum(f * dz_of[n] * np.clip(x_of[n] - xs, 0.0, None) for n, f in named_forces)
+        return M[:-1].reshape(8, 100).mean(axis=1)
+
+    M_true = segment_moments(f_true.items())
+    M_est = segment_moments(zip(six, np.asarray(est.lam)))
+    assert np.max(np.abs(M_est - M_true)) < 0.05 * np.max(np.abs(M_true)), (M_est, M_true)
+    F_true = sum(f * dz_of[n] for n, f in f_true.items())
+    F_est = sum(float(l) * dz_of[n] for n, l in zip(six, est.lam))
+    assert abs(F_est - F_true) < 0.1 * abs(f_true["t50mm"]), (F_est, F_true)
+    tip = lambda V: np.asarray(fj.effector_positions(model, V, "tip"))[0]
+    assert np.linalg.norm(tip(fj.full_displacement(model, est.u)) - tip(U)) < 0.02 * g.length
