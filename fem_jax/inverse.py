@@ -31,8 +31,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import linsolve
 from . import solver as fsolver
-from .model import Model, Params, effector_angles, effector_positions, full_displacement
+from .model import Model, Params, effector_angles, effector_positions, full_displacement, residual, tangent_values
 
 QP_BACKENDS = ("clarabel", "jax")
 # status codes of an estimate (EstimateResult.status)
@@ -118,7 +119,7 @@ def effector_response(model: Model, spec: InverseSpec, params: Params, u: jax.Ar
     per actuator column) and W = H_e X (H_e = d readout / du). K: the tangent's CSC data at u
     when already assembled."""
     lam0 = actuation_of(model, spec, params)
-    dr = jax.jacfwd(lambda l: fsolver.residual(model, u, with_actuation(model, spec, params, l)))(lam0)
+    dr = jax.jacfwd(lambda l: residual(model, u, with_actuation(model, spec, params, l)))(lam0)
     X = fsolver.tangent_solve(model, u, params, -dr, spec.newton.linear_solver, K=K)
     d, H_e = jax.linearize(lambda w: readout(model, spec, full_displacement(model, w)), u)
     return d, jax.vmap(H_e, in_axes=1, out_axes=1)(X), X
@@ -224,7 +225,19 @@ def _clarabel_host(P, q, lb, ub):
                            tol_gap_abs=1e-12, tol_gap_rel=1e-12, tol_feas=1e-12, verbose=False)
     if y is None or not np.all(np.isfinite(y)):
         return np.full(n, np.nan), np.array(False)
-    return np.clip(D * np.asarray(y, float), lb, ub), np.array(True)
+    # polish: an interior point stops ~1e-7 (scaled) inside an active bound; take its active
+    # set and solve the free components exactly, as the optimality conditions state them
+    y = np.asarray(y, float)
+    at_lo, at_hi = (y - np.where(fixed, lb / D, lo) < 1e-6), (np.where(fixed, ub / D, hi) - y < 1e-6)
+    x = np.clip(D * y, lb, ub)
+    xa = np.where(at_lo | fixed, lb, np.where(at_hi, ub, 0.0))
+    free = ~(at_lo | at_hi | fixed)
+    if free.any():
+        xa[free] = np.linalg.solve(P[np.ix_(free, free)], -(q[free] + P[np.ix_(free, ~free)] @ xa[~free]))
+    g = P @ xa + q  # multipliers' signs: the polished point must satisfy the KKT conditions
+    kkt = (np.all(xa >= lb - 1e-12 * (1 + np.abs(lb))) and np.all(xa <= ub + 1e-12 * (1 + np.abs(ub)))
+           and np.all(g[at_lo & ~fixed] >= -1e-9 * np.abs(q).max()) and np.all(g[at_hi & ~fixed] <= 1e-9 * np.abs(q).max()))
+    return (np.clip(xa, lb, ub) if kkt else x), np.array(True)
 
 
 def solve_box_qp_clarabel(P, q, lb, ub):
@@ -254,25 +267,30 @@ def _bounds(spec: InverseSpec, known_values):
 
 
 def chord_equilibrium(model: Model, params: Params, u: jax.Array, K: jax.Array,
-                      opts: fsolver.NewtonOptions, max_steps: int = 12):
+                      opts: fsolver.NewtonOptions, max_steps: int = 6):
     """Equilibrium by chord (modified Newton) steps u <- u - K^-1 r(u) with a fixed tangent K
     (CSC data) whose factorisation the linear solver keeps: each step is a residual and a
-    back-solve. Converges linearly when u starts close (a predicted state); returns (u, ok)
-    with ok when ||r|| <= opts.rtol ||f_ext|| within max_steps."""
-    tol = opts.rtol * jnp.linalg.norm(fsolver.residual(model, jnp.zeros_like(u), params))
+    back-solve. Worth it only when u starts close (a predicted state) and K is still
+    representative: the steps stop as soon as one fails to halve the residual (the slender
+    strip's tangent changes too fast), and the best point is returned for Newton to finish.
+    Returns (u, ok) with ok when ||r|| <= opts.rtol ||f_ext||."""
+    tol = opts.rtol * jnp.linalg.norm(residual(model, jnp.zeros_like(u), params))
 
     def cond(c):
-        _, r, k = c
-        rn = jnp.linalg.norm(r)
-        return (rn > tol) & (k < max_steps) & jnp.isfinite(rn)
+        _, rn, _, k, contracting = c
+        return (rn > tol) & (k < max_steps) & contracting
 
     def body(c):
-        u, r, k = c
-        u = u - fsolver.linsolve.solve(model.static, K, r, method=opts.linear_solver)
-        return u, fsolver.residual(model, u, params), k + 1
+        u, rn, r, k, _ = c
+        un = u - linsolve.solve(model.static, K, r, method=opts.linear_solver)
+        rr = residual(model, un, params)
+        rnn = jnp.linalg.norm(rr)
+        better = rnn <= 0.5 * rn  # finite and contracting
+        return (jnp.where(better, un, u), jnp.where(better, rnn, rn), jnp.where(better, rr, r), k + 1, better)
 
-    u, r, _ = jax.lax.while_loop(cond, body, (u, fsolver.residual(model, u, params), 0))
-    return u, jnp.linalg.norm(r) <= tol
+    r0 = residual(model, u, params)
+    u, rn, _, _, _ = jax.lax.while_loop(cond, body, (u, jnp.linalg.norm(r0), r0, 0, jnp.isfinite(jnp.linalg.norm(r0))))
+    return u, rn <= tol
 
 
 @partial(jax.jit, static_argnums=(1,))
@@ -293,10 +311,10 @@ def estimate_jit(model: Model, spec: InverseSpec, params: Params, target, known_
         # tangent (back-solves only); full Newton if they stall, then from rest (load-stepped)
         u_eq, ok_eq = chord_equilibrium(model, p, u, K_last, spec.newton)
         res = jax.lax.cond(ok_eq, lambda: fsolver.EquilibriumResult(u_eq, 0, 0.0, True, 1.0),
-                           lambda: fsolver._solve(model, p, u, spec.newton))
+                           lambda: fsolver.newton_solve(model, p, u_eq, spec.newton))
         res = jax.lax.cond(res.converged, lambda: res,
-                           lambda: fsolver._solve(model, p, jnp.zeros_like(u), spec.newton))
-        K = fsolver.tangent_values(model, res.u, p)
+                           lambda: fsolver.newton_solve(model, p, jnp.zeros_like(u), spec.newton))
+        K = tangent_values(model, res.u, p)
         d, W, X = effector_response(model, spec, p, res.u, K)
         e = d - target
         P, q = qp_objective_terms(spec, W, e, lam)
@@ -314,7 +332,7 @@ def estimate_jit(model: Model, spec: InverseSpec, params: Params, target, known_
         return u_next, lam_next, k + 1, status, e, K
 
     m = rest.shape[0]
-    K0 = fsolver.tangent_values(model, u0, with_actuation(model, spec, params, lam_start))
+    K0 = tangent_values(model, u0, with_actuation(model, spec, params, lam_start))
     init = (u0, lam_start, 0, jnp.where(in_range, -1, BAD_INPUT), jnp.full(m, jnp.nan), K0)
     u, lam, k, status, e, _ = jax.lax.while_loop(lambda c: c[3] == -1, body, init)
     # the converged lam satisfies the QP's fixed point: its equilibrium u and residual e match
@@ -386,7 +404,7 @@ def estimate_sequence(model, spec, params, targets, known_values, progress: bool
 def estimator_objective(model, spec, params, target, lam, u0):
     """Phi(lam) = 1/2 ||delta_e(u*(lam)) - target||^2 + 1/2 eps lam^T S lam (differentiable in
     lam, params and target through the implicit equilibrium)."""
-    res = fsolver._solve(model, with_actuation(model, spec, params, lam), jax.lax.stop_gradient(u0), spec.newton)
+    res = fsolver.newton_solve(model, with_actuation(model, spec, params, lam), jax.lax.stop_gradient(u0), spec.newton)
     e = readout(model, spec, full_displacement(model, res.u)) - target
     return 0.5 * e @ e + 0.5 * spec.eps * lam @ (jnp.asarray(spec.S_diag) * lam)
 
@@ -423,5 +441,5 @@ def _implicit_estimate(model, spec, params, target, known_values, u_star, lam_st
     lam = lam_star - jnp.linalg.solve(H_ff, g)
     known = np.array(spec.known)
     lam = jnp.where(known, jnp.zeros(spec.n).at[np.flatnonzero(known)].set(known_values), lam)
-    eq = fsolver._solve(model, with_actuation(model, spec, params, lam), u_star, spec.newton)
+    eq = fsolver.newton_solve(model, with_actuation(model, spec, params, lam), u_star, spec.newton)
     return lam, full_displacement(model, eq.u)

@@ -125,7 +125,11 @@ def _newton(model: Model, params: Params, u0: jax.Array, opts: NewtonOptions) ->
         u, k = c["u"], c["k"]
         r = residual(model, u, p)
         rn = jnp.linalg.norm(r)
-        stalled = (k > 0) & (rn <= opts.stall_rtol * ref * t) & (rn > 0.5 * c["rn_prev"])
+        # round-off floor: Newton no longer halves |r|, and |r| is small against the load or
+        # the last step was at round-off level against u (tiny loads, where |f_ext| is itself
+        # below the internal forces' round-off)
+        tiny_step = jnp.linalg.norm(c["du_back"]) <= 1e-10 * jnp.linalg.norm(u)
+        stalled = (k > 0) & (rn > 0.5 * c["rn_prev"]) & ((rn <= opts.stall_rtol * ref * t) | tiny_step)
         ok = (rn <= tol * t) | stalled
         bad = (~jnp.isfinite(rn)) | (k >= opts.max_step_iters)
 
@@ -189,7 +193,9 @@ def tangent_solve(model: Model, u: jax.Array, params: Params, b: jax.Array,
 
 
 @partial(jax.custom_jvp, nondiff_argnums=(3,))
-def _solve(model: Model, params: Params, u0: jax.Array, opts: NewtonOptions) -> EquilibriumResult:
+def newton_solve(model: Model, params: Params, u0: jax.Array, opts: NewtonOptions) -> EquilibriumResult:
+    """The traceable equilibrium (use inside jit; `equilibrium` is the user entry point):
+    Newton from u0 (not differentiated), implicit derivatives in params."""
     return _newton(model, params, u0, opts)
 
 
@@ -197,7 +203,7 @@ def _float0_like(x):
     return np.zeros(np.shape(x), dtype=jax.dtypes.float0)
 
 
-@_solve.defjvp
+@newton_solve.defjvp
 def _solve_jvp(opts, primals, tangents):
     # implicit function theorem at r(u*, theta) = 0: du* = -K^-1 (dr/dtheta) dtheta. Reverse
     # mode transposes this: one adjoint solve with K at the solution, one VJP of r -- never
@@ -205,7 +211,7 @@ def _solve_jvp(opts, primals, tangents):
     # geometry) are not propagated.
     model, params, u0 = primals
     _, dparams, _ = tangents
-    res = _solve(model, params, u0, opts)
+    res = newton_solve(model, params, u0, opts)
     dr = jax.jvp(lambda p: residual(model, res.u, p), (params,), (dparams,))[1]
     du = tangent_solve(model, res.u, params, -dr, opts.linear_solver)
     zero = jnp.zeros_like(res.residual_norm)
@@ -214,7 +220,7 @@ def _solve_jvp(opts, primals, tangents):
 
 @partial(jax.jit, static_argnames=("options",))
 def _equilibrium_jit(model, params, u0, options):
-    return _solve(model, params, jax.lax.stop_gradient(u0), options)
+    return newton_solve(model, params, jax.lax.stop_gradient(u0), options)
 
 
 def equilibrium(model: Model, params: Params, u0: jax.Array | None = None,
