@@ -158,3 +158,16 @@ def test_strip_round_trip_with_forces_off_the_estimator_pads():
     assert abs(F_est - F_true) < 0.1 * abs(f_true["t50mm"]), (F_est, F_true)
     tip = lambda V: np.asarray(fj.effector_positions(model, V, "tip"))[0]
     assert np.linalg.norm(tip(fj.full_displacement(model, est.u)) - tip(U)) < 0.02 * g.length
+
+
+def test_sequence_helper_warm_starts_each_frame(finger_case):
+    model, p, spec = finger_case
+    forces = [1.0, 1.2, 1.4]
+    targets = [np.asarray(inv.readout(model, spec, _forward(model, p._replace(pressure=jnp.asarray(8e3),
+                                                                            forces=jnp.array([f])))))
+               for f in forces]
+    out = inv.estimate_sequence(model, spec, p, targets, np.full((3, 1), 8e3), progress=False)
+    assert [int(r.status) for r in out] == [inv.CONVERGED] * 3
+    assert np.allclose([float(r.lam[1]) for r in out], forces, rtol=1e-3)
+    cold = inv.estimate(model, spec, p, targets[2], [8e3])
+    assert int(out[2].iterations) <= int(cold.iterations)  # the previous frame is a better start than rest
