@@ -82,7 +82,8 @@ def _jaxfem(model, params) -> tuple[float | None, str | None]:
         np.savez(npz, nodes=mesh.nodes, cells=mesh.cells, clamped=mesh.node_sets["clamped"],
                  load_face_x=g.length, traction=np.array([0.0, 0.0, -force / (g.width * g.thickness)]),
                  E=float(params.E), nu=float(params.nu))
-        out = subprocess.run([str(py), str(ROOT / "experiments" / "jaxfem" / "solve_npz.py"), str(npz)],
+        # --abs-tol: jax-fem's residual has a higher round-off floor than rel_tol * |f_ext| here
+        out = subprocess.run([str(py), str(ROOT / "experiments" / "jaxfem" / "solve_npz.py"), str(npz), "--abs-tol", "1e-10"],
                              capture_output=True, text=True, timeout=1800)
     if out.returncode != 0:
         return None, "jax-fem run failed: " + out.stderr.strip().splitlines()[-1][:200]
