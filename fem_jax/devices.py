@@ -157,14 +157,14 @@ def strip_pads(g: StripGeometry = StripGeometry()) -> tuple:
 
 
 def finger_mesh(max_cell=FINGER_MAX_CELL, element="TET10", g: FingerGeometry = FingerGeometry(),
-                stl: Path | None = None) -> Mesh:
+                stl: Path | None = None, min_cell: float | None = None) -> Mesh:
     """Mesh the finger STL with named sets: clamped (x = 0), chamber faces, the constraint
     layer (bottom nodes on the mid-width line, ordered along x), sensor points on it,
     markers on the side y = 0 at mid-base height (last at the tip)."""
     stl = Path(stl or MESH_DIR / "finger.stl")
     if not stl.exists():
         write_finger_stl(g, stl)
-    mesh, lines, solid = mesh_from_stl(stl, max_cell, element, name="finger")
+    mesh, lines, solid = mesh_from_stl(stl, max_cell, element, name="finger", min_cell=min_cell)
     bottom = _nodes_on(mesh, 2, 0.0)
     y_line = mesh.nodes[bottom, 1][np.argmin(np.abs(mesh.nodes[bottom, 1] - g.width / 2))]
     layer = bottom[np.abs(mesh.nodes[bottom, 1] - y_line) < 1e-9]
@@ -193,8 +193,11 @@ def strip_model(material="neo_hookean", max_cell=STRIP_MAX_CELL, element="TET10"
 
 
 def finger_model(material="neo_hookean", max_cell=FINGER_MAX_CELL, element="TET10",
-                 g: FingerGeometry = FingerGeometry()) -> Model:
-    return build_model(finger_mesh(max_cell, element, g), material, pads=finger_pads(g), constraint_EA=g.layer_EA)
+                 g: FingerGeometry = FingerGeometry(), min_cell: float | None = None) -> Model:
+    """min_cell [m]: grade the grid from this size at the walls (None: uniform, the default;
+    meshes/README.md has the accuracy of both)."""
+    return build_model(finger_mesh(max_cell, element, g, min_cell=min_cell), material, pads=finger_pads(g),
+                       constraint_EA=g.layer_EA)
 
 
 def strip_nominal_force(g: StripGeometry = StripGeometry(), E=STRIP_MATERIAL["E"], deflection=0.2) -> float:

@@ -92,3 +92,15 @@ def test_embedding_reproduces_quadratic_fields():
     field = lambda X: np.stack([X[:, 0] ** 2, X[:, 0] * X[:, 1], X[:, 2] ** 2 - X[:, 1]], 1)
     interp = np.einsum("ka,kai->ki", emb.N, field(mesh.nodes)[mesh.cells[emb.element]])
     np.testing.assert_allclose(interp, field(pts), atol=1e-12)
+
+
+def test_graded_subdivision_refines_towards_both_ends():
+    from fem_jax.mesh import graded_subdivision
+    pts = np.concatenate([[0.0], graded_subdivision(0.0, 0.081, 0.010, 0.0012, 2.0)])
+    h = np.diff(pts)
+    assert np.isclose(pts[-1], 0.081) and np.all(h > 0)
+    assert h.max() <= 0.010 + 1e-12
+    assert np.isclose(h[0], h[-1]) and h[0] < 0.0015  # ~min_cell at both features
+    assert np.allclose(h[1:4] / h[:3], 2.0)  # geometric growth away from the features
+    uniform = graded_subdivision(0.0, 0.081, 0.010)
+    assert np.allclose(np.diff(np.concatenate([[0.0], uniform])), 0.081 / 9)
