@@ -68,6 +68,7 @@ def _profile(model, spec, params, u):
     lb, ub = jnp.asarray(spec.lower), jnp.asarray(spec.upper)
     k = K(u)
     return dict(tangent_ms=round(ms(lambda: K(u).block_until_ready()), 2),
+                # a fresh perturbation each call: the solver would otherwise reuse its factorisation
                 factor_solve_ms=round(ms(lambda: S(k * (1 + 1e-12 * np.random.rand()), -u).block_until_ready()), 2),
                 W_ms=round(ms(lambda: Wf(u).block_until_ready()), 2),
                 qp_ms=round(ms(lambda: inv.solve_box_qp(P, q, lb, ub, spec.qp)[0].block_until_ready()), 3))

@@ -17,6 +17,7 @@ import numpy as np
 import scipy.ndimage as ndi
 
 from .mesh import Mesh, MeshError, boundary_faces, boxes_to_stl, face_centroids_normals, mesh_from_stl, with_sets
+from .inverse import make_spec
 from .model import Model, Pad, Params, build_model, make_params
 
 MESH_DIR = Path(__file__).resolve().parent.parent / "meshes"
@@ -234,7 +235,6 @@ def finger_spec(model: Model, params: Params, pad: str = "x42mm", eps: float = 1
     """The finger's inverse problem: known chamber pressure (an equality each frame) and the
     unknown contact force at the known pad, 0..FINGER_MAX_FORCE, from the sensor points'
     bending-plane positions."""
-    from .inverse import make_spec
     return make_spec(model, params, ("pressure", pad), (True, False), (0.0, 0.0),
                      (FINGER_MAX_PRESSURE, FINGER_MAX_FORCE), "sensor", "positions", eps=eps, **kw)
 
@@ -253,7 +253,6 @@ def strip_spec(model: Model, params: Params, pads: tuple | None = None, f_max: f
     points' tangent angles. pads: default STRIP_WELL_POSED_PADS (18, 38, 58, 78, 118 mm); pass
     the six of strip_pads() for the paper's set (rank-deficient: the regulariser splits the
     invisible combination)."""
-    from .inverse import make_spec
     pads = tuple(pads or STRIP_WELL_POSED_PADS)
     n = len(pads)
     return make_spec(model, params, pads, (False,) * n, (-f_max,) * n, (f_max,) * n, "sensor", "angles",

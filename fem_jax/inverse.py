@@ -22,6 +22,7 @@ actuators are substituted: jittable and differentiable, for up to 8 unknown actu
 """
 from __future__ import annotations
 
+import dataclasses
 import itertools
 from dataclasses import dataclass
 from functools import partial
@@ -156,7 +157,7 @@ def make_spec(model: Model, params: Params, actuators, known, lower, upper, effe
     S = np.sum(np.asarray(W0) ** 2, axis=0)
     if not np.all(S > 0):
         raise ValueError(f"actuators {[a for a, s in zip(actuators, S) if s <= 0]} do not move the effectors")
-    return InverseSpec(**{**spec.__dict__, "S_diag": tuple(map(float, S))})
+    return dataclasses.replace(spec, S_diag=tuple(map(float, S)))
 
 
 @partial(jax.jit, static_argnums=(1,))
@@ -378,8 +379,8 @@ def estimate(model: Model, spec: InverseSpec, params: Params, target, known_valu
     """
     if check:
         target, known_values = validate_frame(model, spec, target, known_values)
-    dtype = jnp.result_type(float)
-    params = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), params)
+    params = fsolver.canonical_params(params)
+    dtype = params.E.dtype
     if previous is None:
         u0, lam0 = jnp.zeros(model.static.n_free, dtype), actuation_of(model, spec, params)
     else:
@@ -439,7 +440,6 @@ def _implicit_estimate(model, spec, params, target, known_values, u_star, lam_st
     H_ff = jnp.where(free[:, None] & free[None, :], H, jnp.eye(spec.n))
     g = jnp.where(free, grad(lam_star, params, target), 0.0)
     lam = lam_star - jnp.linalg.solve(H_ff, g)
-    known = np.array(spec.known)
-    lam = jnp.where(known, jnp.zeros(spec.n).at[np.flatnonzero(known)].set(known_values), lam)
+    lam = jnp.where(np.array(spec.known), _bounds(spec, known_values)[0], lam)  # known: the given values
     eq = fsolver.newton_solve(model, with_actuation(model, spec, params, lam), u_star, spec.newton)
     return lam, full_displacement(model, eq.u)

@@ -105,7 +105,7 @@ def _pardiso_for(static: ModelStatic) -> _Pardiso:
     return _PARDISO[static]
 
 
-def _host_solver(static: ModelStatic, method: str, transpose: bool, rhs_ndim: int):
+def _host_solver(static: ModelStatic, method: str, rhs_ndim: int):
     """Host function for pure_callback with vmap_method="expand_dims": under vmap, data
     (..., nnz) and rhs (..., n[, k]) carry leading batch axes (size 1 where unbatched). One
     factorisation per distinct matrix; all right-hand sides of a matrix in one back-solve."""
@@ -117,37 +117,37 @@ def _host_solver(static: ModelStatic, method: str, transpose: bool, rhs_ndim: in
         D = data.reshape(-1, data.shape[-1])
         R = np.broadcast_to(rhs, batch + base).reshape((-1, n, int(np.prod(base[1:], dtype=int))))
         if len(D) == 1:  # one matrix (the usual case: a batch of right-hand sides)
-            x = _solve_host(static, method, transpose, D[0], R.transpose(1, 0, 2).reshape(n, -1))
+            x = _solve_host(static, method, D[0], R.transpose(1, 0, 2).reshape(n, -1))
             x = x.reshape(n, len(R), -1).transpose(1, 0, 2)
         else:
             D = np.broadcast_to(data, batch + data.shape[-1:]).reshape(-1, data.shape[-1])
-            x = np.stack([_solve_host(static, method, transpose, d, r) for d, r in zip(D, R)])
+            x = np.stack([_solve_host(static, method, d, r) for d, r in zip(D, R)])
         return x.reshape(batch + base).astype(rhs.dtype)
     return solve
 
 
-def _solve_host(static, method, transpose, data, rhs):
+def _solve_host(static, method, data, rhs):
     """x (n, m) for K x = rhs (n, m), K from CSC data (nnz,)."""
     if not (np.all(np.isfinite(data)) and np.all(np.isfinite(rhs))):
         return np.full_like(rhs, np.nan)  # PARDISO can crash the process on NaN input
     try:
         if method == "pardiso":
-            return _pardiso_for(static).solve(data, rhs)  # K is symmetric: K^T x = b is the same
-        return superlu_factor(static, data).solve(rhs, trans="T" if transpose else "N")
+            return _pardiso_for(static).solve(data, rhs)
+        return superlu_factor(static, data).solve(rhs)
     except (RuntimeError, pypardiso.PyPardisoError if pypardiso else RuntimeError):
         return np.full_like(rhs, np.nan)  # singular: NaN, Newton treats it as a failed step
 
 
-def _dense(static: ModelStatic, data, transpose: bool):
+def _dense(static: ModelStatic, data):
     n = static.n_free
     cols = np.repeat(np.arange(n), np.diff(static.indptr))
     A = jnp.zeros((n, n), data.dtype).at[static.indices, cols].set(data)
-    return A.T if transpose else A
+    return A
 
 
-def solve(static: ModelStatic, data: jax.Array, rhs: jax.Array, transpose: bool = False,
-          method: str = DEFAULT_SOLVER) -> jax.Array:
-    """Solve K x = rhs (or K^T x = rhs) for K given as CSC data (nnz,) on the model pattern.
+def solve(static: ModelStatic, data: jax.Array, rhs: jax.Array, method: str = DEFAULT_SOLVER) -> jax.Array:
+    """Solve K x = rhs for K given as CSC data (nnz,) on the model pattern. K is an energy
+    Hessian, hence symmetric: the adjoint solve is the same solve (no transpose variant).
 
     rhs: (n_free,) or (n_free, k). Works inside jit (host callback for "pardiso" and
     "superlu"). A singular K gives NaN, not an exception.
@@ -156,8 +156,8 @@ def solve(static: ModelStatic, data: jax.Array, rhs: jax.Array, transpose: bool 
         if method == "pardiso" and pypardiso is None:
             raise ValueError("linear solver 'pardiso' needs pypardiso with MKL (x86-64); use 'superlu'")
         out = jax.ShapeDtypeStruct(rhs.shape, rhs.dtype)
-        return jax.pure_callback(_host_solver(static, method, transpose, rhs.ndim), out, data, rhs,
+        return jax.pure_callback(_host_solver(static, method, rhs.ndim), out, data, rhs,
                                  vmap_method="expand_dims")
     if method == "dense":
-        return jnp.linalg.solve(_dense(static, data, transpose), rhs)
+        return jnp.linalg.solve(_dense(static, data), rhs)
     raise ValueError(f"unknown linear solver {method!r}; choose one of {LINEAR_SOLVERS}")

@@ -232,12 +232,17 @@ def equilibrium(model: Model, params: Params, u0: jax.Array | None = None,
     EquilibriumResult; when `converged` is False, `u` is the last converged load step's
     state (load_factor < 1), never an unconverged iterate.
     """
-    # canonical float leaves: a Python float (weakly typed) and an array of the same value
-    # must not compile twice
-    dtype = jnp.result_type(float)
-    params = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype=dtype), params)
+    params = canonical_params(params)
+    dtype = params.E.dtype
     u0 = jnp.zeros(model.static.n_free, dtype) if u0 is None else jnp.asarray(u0, dtype)
     return _equilibrium_jit(model, params, u0, options)
+
+
+def canonical_params(params: Params) -> Params:
+    """Params with every leaf a float array of the default float dtype: a Python float
+    (weakly typed) and an array of the same value must not compile a jitted entry twice."""
+    dtype = jnp.result_type(float)
+    return jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype=dtype), params)
 
 
 def solve_full(model: Model, params: Params, **kw):

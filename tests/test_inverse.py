@@ -1,5 +1,7 @@
 """The inverse problem: round trips, QP backends, equalities and bounds, bad input, implicit
 derivatives of the estimator (central differences, float64)."""
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -26,7 +28,7 @@ def _forward(model, params):
 @pytest.mark.parametrize("qp", ["clarabel", "jax"])
 def test_finger_round_trip_recovers_force_and_markers(finger_case, qp):
     model, p, spec = finger_case
-    spec = inv.InverseSpec(**{**spec.__dict__, "qp": qp})
+    spec = dataclasses.replace(spec, qp=qp)
     truth = p._replace(pressure=jnp.asarray(12e3), forces=jnp.array([3.0]))
     U = _forward(model, truth)
     est = inv.estimate(model, spec, p, inv.readout(model, spec, U), [12e3])
@@ -43,7 +45,7 @@ def test_force_bound_is_never_violated(finger_case):
     # a shape that needs more force than allowed: the force stops at its bound
     U = _forward(model, p._replace(pressure=jnp.asarray(5e3), forces=jnp.array([2.0 * dv.FINGER_MAX_FORCE])))
     for qp in ("clarabel", "jax"):
-        s = inv.InverseSpec(**{**spec.__dict__, "qp": qp})
+        s = dataclasses.replace(spec, qp=qp)
         est = inv.estimate(model, s, p, inv.readout(model, s, U), [5e3])
         assert int(est.status) == inv.CONVERGED
         assert float(est.lam[1]) <= dv.FINGER_MAX_FORCE + 1e-9
@@ -90,8 +92,7 @@ def test_bad_input_gives_clear_errors(finger_case):
 def test_differentiable_estimate_matches_central_differences(finger_case):
     model, p, spec = finger_case
     # converge the estimate far below the FD error so the check measures the derivative
-    spec = inv.InverseSpec(**{**spec.__dict__, "gn_rtol": 1e-11,
-                              "newton": fj.NewtonOptions(rtol=1e-13, stall_rtol=1e-9)})
+    spec = dataclasses.replace(spec, gn_rtol=1e-11, newton=fj.NewtonOptions(rtol=1e-13, stall_rtol=1e-9))
     truth = p._replace(pressure=jnp.asarray(10e3), forces=jnp.array([2.0]))
     U = _forward(model, truth)
     target = inv.readout(model, spec, U) + 1e-5 * jnp.sin(jnp.arange(2 * 3.0))  # not exactly reachable
