@@ -31,6 +31,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import jax
+import jax.flatten_util
 import jax.numpy as jnp
 import numpy as np
 import optax
@@ -47,6 +48,7 @@ WINDOW = 5  # the strip CNN's input: the last 5 resistance vectors
 MARKER_SCALE = 1e-3  # [m] marker errors are measured in mm in the losses
 FORCE_SCALE = 0.5  # [N] force errors in units of 0.5 N
 CONTACT_N = 0.05  # [N] a frame is in contact when the measured force exceeds this (issue 5)
+FORCE_RANGE = 5.0  # [N] force errors are scored relative to this range (issue 5)
 
 
 @dataclass
@@ -185,7 +187,8 @@ class JointOptions:
     n_chain: int = 3            # validation arm / strip frames per step through the full chain
     n_sweep: int = 2            # finger sweep frames per step (forward model)
     n_regressor: int = 128      # training frames per step for the regressor's targets
-    checkpoint_every: int = 5
+    checkpoint_every: int = 5   # also the interval of the selection score
+    n_select: int = 12          # selection-block frames scored at step 0 and every checkpoint
     fit_model: bool = True      # False for the strip (E and scale not identified)
 
 
@@ -218,9 +221,10 @@ def joint_loss_terms(theta, est: ch.Estimator, data: RigData, batch: dict, key, 
         pad = None if data.rig == "strip" else float(np.array(f.pads)[f.pad[k]])
         force, markers, res = ch.chain_frame(est, mp, target, f.pressure[k], pad, previous=warm.get(k))
         warm[k] = res
-        # relative to each marker's distance from the base, in %: the scoring metric's weighting
-        dist = np.linalg.norm(f.markers[k] - base_point(data.rig), axis=-1)
-        m_err.append(jnp.mean(jnp.sum((markers - f.markers[k]) ** 2, -1) / (0.01 * dist) ** 2))
+        # in mm, every marker alike: the camera's noise is the same at every marker, so this is
+        # the likelihood weighting (relative errors would let the noise of the markers nearest
+        # the base, a few % of their 10 mm distance, dominate the loss and its gradient)
+        m_err.append(jnp.mean(jnp.sum((markers - f.markers[k]) ** 2, -1)) / MARKER_SCALE ** 2)
         if data.rig == "finger":
             f_err.append(((force - f.force[k]) / FORCE_SCALE) ** 2)
     if m_err:
@@ -230,31 +234,92 @@ def joint_loss_terms(theta, est: ch.Estimator, data: RigData, batch: dict, key, 
     return terms
 
 
-def _batch(data: RigData, opts: JointOptions, key, step: int, train_xy) -> dict:
+SELECT_BLOCK_S = 2.0  # [s] the validation session alternates fit / selection blocks of this length
+
+
+def validation_split(data: RigData) -> tuple[np.ndarray, np.ndarray]:
+    """(fit, select) frame indices of the validation session: frames informative for the chain
+    (the finger's in contact, the strip's with a regressor input) in alternating 2 s blocks --
+    blocks, not alternating frames, because neighbouring frames are nearly the same shape."""
+    f = data.frames["val"]
+    pool = contact_frames(f) if data.rig == "finger" else data.valid["val"]
+    odd = (np.floor((f.t[pool] - f.t[0]) / SELECT_BLOCK_S).astype(int) % 2) == 1
+    return pool[~odd], pool[odd]
+
+
+def selection_frames(data: RigData, n: int) -> np.ndarray:
+    """n selection-block frames spread evenly over the block (the same every call)."""
+    sel = validation_split(data)[1]
+    return sel[np.linspace(0, len(sel) - 1, min(n, len(sel))).astype(int)] if len(sel) else sel
+
+
+def selection_score(theta, est: ch.Estimator, data: RigData, idx) -> float:
+    """The scoring metric on validation frames idx that the joint loss never sees: mean
+    relative marker error [% of each marker's distance to the base], plus for the finger the
+    mean absolute force error [% of 5 N]; frames that do not converge count as 100 %."""
+    f = data.frames["val"]
+    rows = np.searchsorted(data.valid["val"], idx)
+    targets = regressor_targets(theta["regressor"], data, "val")[rows]
+    pad_x = np.array(f.pads)[f.pad[idx]] if f.pads else np.zeros(len(idx))
+    F_hat, markers, status = ch.estimate_frames(est, theta["model"], targets, f.pressure[idx], pad_x)
+    ok = status == 0
+    dist = np.linalg.norm(f.markers[idx] - base_point(data.rig), axis=-1)
+    rel = np.linalg.norm(markers - f.markers[idx], axis=-1) / dist
+    per_frame = np.where(ok, 100 * rel.mean(axis=1), 100.0)
+    if data.rig == "finger":
+        per_frame = per_frame + np.where(ok, 100 * np.abs(F_hat - f.force[idx]) / FORCE_RANGE, 100.0)
+    return float(per_frame.mean())
+
+
+def _batch(data: RigData, opts: JointOptions, key, step: int, train_xy, chain_pool) -> dict:
     rng = np.random.default_rng(np.asarray(jax.random.key_data(jax.random.fold_in(key, step))).astype(np.uint32))
     x, y = train_xy
     i = rng.choice(len(x), min(opts.n_regressor, len(x)), replace=False)
-    f = data.frames["val"]
-    pool = contact_frames(f) if data.rig == "finger" else data.valid["val"]
     sweep = rng.choice(sweep_frames(data, 24), opts.n_sweep, replace=False) if "sweep" in data.frames else None
+    n_chain = min(opts.n_chain, len(chain_pool))
     return {"regressor": (jnp.asarray(x[i]), jnp.asarray(y[i])), "sweep": sweep,
-            "chain": rng.choice(pool, opts.n_chain, replace=False) if opts.n_chain else np.zeros(0, int)}
+            "chain": rng.choice(chain_pool, n_chain, replace=False) if n_chain else np.zeros(0, int)}
+
+
+def _fingerprint(theta0, opts: JointOptions) -> str:
+    """Identifies the fit a checkpoint belongs to (start point and options)."""
+    import hashlib
+    flat = np.asarray(jax.flatten_util.ravel_pytree(theta0)[0], np.float64)
+    return hashlib.sha256(flat.tobytes() + repr(opts).encode()).hexdigest()
 
 
 def joint_fit(theta0: dict, est: ch.Estimator, data: RigData, opts: JointOptions, key,
               checkpoint: Path | None = None, progress: bool = True, stop_after: int | None = None):
-    """The joint loop (see module docstring); returns (theta, history of loss terms).
+    """The joint loop (see module docstring); returns (theta, history): history["steps"] the
+    loss terms of every step, history["selection"] the selection scores [%] by step and
+    history["chosen_step"] the step whose theta is returned.
 
-    checkpoint: file holding (step, theta, optimizer state, history), rewritten atomically
-    every opts.checkpoint_every steps; an existing one is resumed. stop_after: stop (as if
-    killed) after this many steps of this call -- for testing the resume."""
+    The chain frames come from the validation session's fit blocks; at step 0 (the start,
+    e.g. the staged solution) and at every checkpoint the selection score (`selection_score`,
+    on the selection blocks the loss never sees) is evaluated, and the returned theta is the
+    best scored one -- so the joint fit cannot return something worse on held-out validation
+    data than what it started from. With no selection frames the last theta is returned.
+
+    checkpoint: file holding the loop's state, rewritten atomically every
+    opts.checkpoint_every steps; an existing one is resumed (it must belong to the same start
+    and options). stop_after: stop (as if killed) after this many steps of this call -- for
+    testing the resume."""
     from tqdm import tqdm
 
     opt = _optimizer(opts)
-    theta, state, history, start = theta0, opt.init(theta0), [], 0
+    fingerprint = _fingerprint(theta0, opts)
+    theta, state, start = theta0, opt.init(theta0), 0
+    history = {"steps": [], "selection": [], "chosen_step": None}
+    select_idx = selection_frames(data, opts.n_select)
+    best = None  # (score, step, theta)
     if checkpoint is not None and Path(checkpoint).exists():
-        start, theta, state, history = pickle.loads(Path(checkpoint).read_bytes())
+        saved = pickle.loads(Path(checkpoint).read_bytes())
+        if not isinstance(saved, dict) or saved.get("fingerprint") != fingerprint:
+            raise ValueError(f"{checkpoint}: checkpoint of a different fit (start point or options differ); "
+                             "remove it to start afresh")
+        start, theta, state, history, best = (saved[k] for k in ("step", "theta", "state", "history", "best"))
     warm: dict = {}
+    chain_pool = validation_split(data)[0]
 
     def total(th, batch, k):
         if not opts.fit_model:
@@ -262,24 +327,41 @@ def joint_fit(theta0: dict, est: ch.Estimator, data: RigData, opts: JointOptions
         terms = joint_loss_terms(th, est, data, batch, k, warm)
         return sum(terms.values()), terms
 
+    def consider(step, th):
+        nonlocal best
+        if len(select_idx):
+            score = selection_score(th, est, data, select_idx)
+            history["selection"].append({"step": step, "score": score})
+            if best is None or score < best[0]:
+                best = (score, step, jax.device_get(th))
+
+    if start == 0:
+        consider(0, theta)
     done = 0
     train_xy = training_set(data)
     bar = tqdm(range(start, opts.steps), desc=f"joint {data.rig}", unit="step", disable=not progress)
     for step in bar:
-        batch = _batch(data, opts, key, step, train_xy)
+        batch = _batch(data, opts, key, step, train_xy, chain_pool)
         (loss, terms), g = jax.value_and_grad(total, has_aux=True)(theta, batch, jax.random.fold_in(key, 10_000 + step))
         updates, state = opt.update(g, state, theta)
         theta = optax.apply_updates(theta, updates)
-        history.append({k: float(v) for k, v in terms.items()} | {"total": float(loss)})
-        bar.set_postfix(loss=f"{float(loss):.3g}")
+        history["steps"].append({k: float(v) for k, v in terms.items()} | {"total": float(loss)})
+        bar.set_postfix(loss=f"{float(loss):.3g}", best=f"{best[0]:.3g}@{best[1]}" if best else "-")
         done += 1
         last = step + 1 == opts.steps
-        if checkpoint is not None and ((step + 1) % opts.checkpoint_every == 0 or last or
-                                       (stop_after is not None and done >= stop_after)):
-            _atomic_write_bytes(Path(checkpoint), pickle.dumps((step + 1, jax.device_get(theta),
-                                                                jax.device_get(state), history)))
-        if stop_after is not None and done >= stop_after:
+        killed = stop_after is not None and done >= stop_after
+        if (step + 1) % opts.checkpoint_every == 0 or last:
+            consider(step + 1, theta)
+        if checkpoint is not None and ((step + 1) % opts.checkpoint_every == 0 or last or killed):
+            _atomic_write_bytes(Path(checkpoint), pickle.dumps({
+                "fingerprint": fingerprint, "step": step + 1, "theta": jax.device_get(theta),
+                "state": jax.device_get(state), "history": history, "best": best}))
+        if killed:
             break
+    if best is not None and start + done >= opts.steps:
+        history["chosen_step"] = best[1]
+        return best[2], history
+    history["chosen_step"] = start + done
     return theta, history
 
 

@@ -68,6 +68,12 @@ def score(rig, est, mp, reg, data, stride, with_camera):
     return out
 
 
+# per rig: the strip's steps are cheap (~0.3 s a chain frame), so larger batches; the finger's
+# chain frames cost ~1.5 s each
+JOINT_OPTIONS = {"strip": dict(steps=30, n_chain=8, n_select=24, fit_model=False),
+                 "finger": dict(steps=20, n_chain=4, n_select=12)}
+
+
 def run_rig(rig, data_dir, out_dir, stride, steps, key):
     from calibration import chain as ch
     from calibration import identify as idf
@@ -90,7 +96,7 @@ def run_rig(rig, data_dir, out_dir, stride, steps, key):
         mp = ch.model_params(dv.STRIP_MATERIAL["E"], 1.0)  # not identified (E x scale invariance)
     staged = {"E": float(np.exp(mp.log_E)), "scale": float(np.exp(mp.log_scale)),
               "score": score(rig, est, mp, reg, data, stride, with_camera=True)}
-    opts = idf.JointOptions(steps=steps, fit_model=(rig == "finger"))
+    opts = idf.JointOptions(**(JOINT_OPTIONS[rig] | ({"steps": steps} if steps else {})))
     theta, hist = idf.joint_fit({"model": mp, "regressor": reg}, est, data, opts, key,
                                 checkpoint=out_dir / f"joint_{rig}.ckpt")
     mpj = theta["model"]
@@ -148,7 +154,7 @@ def main(argv=None):
     ap.add_argument("--data", type=Path, default=Path("datasets"))
     ap.add_argument("--out", type=Path, default=Path("results"))
     ap.add_argument("--stride", type=int, default=8, help="score every n-th test frame (30 Hz / 8 = 3.75 Hz)")
-    ap.add_argument("--steps", type=int, default=20, help="joint optimisation steps per rig")
+    ap.add_argument("--steps", type=int, default=None, help="joint optimisation steps per rig (default: JOINT_OPTIONS)")
     args = ap.parse_args(argv)
     jax.config.update("jax_enable_x64", True)
     from calibration import identify as idf
@@ -188,6 +194,8 @@ def main(argv=None):
         "finger_discretization_err_pct": disc_err,
         "finger_E_no_effect_err_pct": 100 * (e_none / truth_none["small_strain_modulus_pa"] - 1),
         "strip_E_note": "not identified: with no force data and gravity off, E and the force scale trade off exactly",
+        "joint_chosen_step": {r: rig_results[r]["joint"]["history"]["chosen_step"] for r in ("strip", "finger")},
+        "joint_selection_scores": {r: rig_results[r]["joint"]["history"]["selection"] for r in ("strip", "finger")},
         "wall_s": time.time() - t0,
     })
     idf.write_json(args.out / "identification.json", summary)

@@ -3,6 +3,7 @@ a short joint fit recovering E, resuming from a checkpoint, and fits blind to tr
 
 Synthetic recordings here are made with the estimator's own (small) finger model, so the fit
 has a known answer."""
+import dataclasses
 import shutil
 
 import jax
@@ -114,14 +115,41 @@ def test_short_joint_fit_recovers_E_and_resumes(finger_setup, tmp_path):
     theta, hist = idf.joint_fit(theta0, est, data, opts, key, progress=False)
     E = float(jnp.exp(theta["model"].log_E))
     assert abs(E - E_TRUE) / E_TRUE < 0.03
-    assert hist[-1]["sweep_markers"] < 0.05 * hist[0]["sweep_markers"]
+    assert hist["steps"][-1]["sweep_markers"] < 0.05 * hist["steps"][0]["sweep_markers"]
     # killed after 10 steps, resumed from its checkpoint: the same result
     ck = tmp_path / "fit.ckpt"
     idf.joint_fit(theta0, est, data, opts, key, checkpoint=ck, progress=False, stop_after=10)
     theta_r, hist_r = idf.joint_fit(theta0, est, data, opts, key, checkpoint=ck, progress=False)
     a, _ = jax.flatten_util.ravel_pytree(theta)
     b, _ = jax.flatten_util.ravel_pytree(theta_r)
-    assert np.allclose(np.asarray(a), np.asarray(b), rtol=1e-10, atol=1e-12) and len(hist_r) == len(hist)
+    assert np.allclose(np.asarray(a), np.asarray(b), rtol=1e-10, atol=1e-12)
+    losses = lambda h: [x["total"] for x in h["steps"]]
+    assert np.allclose(losses(hist_r), losses(hist), rtol=1e-10) and hist_r["chosen_step"] == hist["chosen_step"]
+    # a checkpoint of another fit is refused, not silently resumed
+    with pytest.raises(ValueError, match="different fit"):
+        idf.joint_fit(theta0, est, data, idf.JointOptions(steps=3), key, checkpoint=ck, progress=False)
+
+
+def test_joint_fit_returns_the_best_scored_theta_on_held_out_blocks(finger_setup):
+    """Validation frames in 2 s blocks alternate between the chain loss and the selection
+    score (the blocks must not overlap). With a learning rate that throws E about, the scores
+    differ a lot between steps; the fit must return the theta of the lowest one."""
+    est, data, reg = finger_setup
+    val = data.frames["val"]
+    # frames at 0, 1.5, 3, 4.5 s: blocks [0, 2) and [2, 4) s
+    data = dataclasses.replace(data, frames={**data.frames, "val": val._replace(t=np.arange(len(val.t)) * 1.5)})
+    fit, sel = idf.validation_split(data)
+    assert len(fit) and len(sel) and not set(fit) & set(sel)
+    assert np.all(np.floor(data.frames["val"].t[sel] / 2.0) % 2 == 1)
+    theta0 = {"model": ch.model_params(E_TRUE, 1.0), "regressor": reg}
+    opts = idf.JointOptions(steps=2, lr_model=1.0, lr_regressor=0.0, n_chain=1, n_sweep=1, n_regressor=6,
+                            checkpoint_every=1, n_select=2)
+    theta, hist = idf.joint_fit(theta0, est, data, opts, jax.random.PRNGKey(0), progress=False)
+    scores = [x["score"] for x in hist["selection"]]
+    assert [x["step"] for x in hist["selection"]] == [0, 1, 2]
+    assert max(scores) > 1.5 * min(scores)
+    assert hist["chosen_step"] == int(np.argmin(scores))
+    assert idf.selection_score(theta, est, data, idf.selection_frames(data, 2)) == pytest.approx(min(scores), rel=1e-9)
 
 
 def test_fit_is_blind_to_truth_files(tmp_path):
