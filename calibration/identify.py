@@ -13,11 +13,14 @@ Staged (the paper's procedure, the baseline):
 Joint: one optax (adam) loop over theta = {"model": ModelParams(log_E, log_scale),
 "regressor": weights} from the staged solution, each step on a minibatch of frames, with the
 losses each recording can inform: the regressor's shape targets on every training frame; the
-sweeps' markers through the forward model (E); on the validation arm frames the measured
-force and all markers (beyond the sensor too) through the full chain -- regressor, estimator,
-equilibrium -- by implicit differentiation. The strip has no force data and gravity off, so
-its E and scale trade off exactly (tested): they are held at their nominal values and only the
-regressor is fitted, against its targets and the full-chain markers.
+sweeps' markers through the forward model (E); on the validation arm frames (known contact
+point, measured force) the force and all markers (beyond the sensor too) through the full
+chain -- regressor, estimator, equilibrium -- by implicit differentiation. Hand pushes (unknown
+point and force) inform only the regressor. The validation session alternates 2 s blocks
+between the loss and a selection score; the fit returns the best-scored theta (the start
+included). The strip has no force data and gravity off, so its E and scale trade off exactly
+(tested) and are held at their nominal values; all its recordings are hand pushes, so its joint
+fit has only the regressor's targets and cannot add information to the staged one.
 
 Fits checkpoint every few steps (atomic) and resume from the checkpoint to the same result.
 """
@@ -221,10 +224,9 @@ def joint_loss_terms(theta, est: ch.Estimator, data: RigData, batch: dict, key, 
         pad = None if data.rig == "strip" else float(np.array(f.pads)[f.pad[k]])
         force, markers, res = ch.chain_frame(est, mp, target, f.pressure[k], pad, previous=warm.get(k))
         warm[k] = res
-        # in mm, every marker alike: the camera's noise is the same at every marker, so this is
-        # the likelihood weighting (relative errors would let the noise of the markers nearest
-        # the base, a few % of their 10 mm distance, dominate the loss and its gradient)
-        m_err.append(jnp.mean(jnp.sum((markers - f.markers[k]) ** 2, -1)) / MARKER_SCALE ** 2)
+        # relative to each marker's distance from the base, in %: the scoring metric's weighting
+        dist = np.linalg.norm(f.markers[k] - base_point(data.rig), axis=-1)
+        m_err.append(jnp.mean(jnp.sum((markers - f.markers[k]) ** 2, -1) / (0.01 * dist) ** 2))
         if data.rig == "finger":
             f_err.append(((force - f.force[k]) / FORCE_SCALE) ** 2)
     if m_err:
@@ -237,10 +239,17 @@ def joint_loss_terms(theta, est: ch.Estimator, data: RigData, batch: dict, key, 
 SELECT_BLOCK_S = 2.0  # [s] the validation session alternates fit / selection blocks of this length
 
 
+def known_load_frames(frames: Frames) -> np.ndarray:
+    """Frames whose load point is known: in contact (measured force) with the arm at a
+    recorded contact point. Only these go through the full chain in the joint loss -- a hand
+    push (unknown point, no force; all the strip's recordings) informs only the regressor."""
+    return np.flatnonzero((frames.force > CONTACT_N) & (frames.pad >= 0))
+
+
 def validation_split(data: RigData) -> tuple[np.ndarray, np.ndarray]:
-    """(fit, select) frame indices of the validation session: frames informative for the chain
-    (the finger's in contact, the strip's with a regressor input) in alternating 2 s blocks --
-    blocks, not alternating frames, because neighbouring frames are nearly the same shape."""
+    """(fit, select) frame indices of the validation session in alternating 2 s blocks --
+    blocks, not alternating frames, because neighbouring frames are nearly the same shape.
+    Candidates: the finger's frames in contact, the strip's frames with a regressor input."""
     f = data.frames["val"]
     pool = contact_frames(f) if data.rig == "finger" else data.valid["val"]
     odd = (np.floor((f.t[pool] - f.t[0]) / SELECT_BLOCK_S).astype(int) % 2) == 1
@@ -319,7 +328,7 @@ def joint_fit(theta0: dict, est: ch.Estimator, data: RigData, opts: JointOptions
                              "remove it to start afresh")
         start, theta, state, history, best = (saved[k] for k in ("step", "theta", "state", "history", "best"))
     warm: dict = {}
-    chain_pool = validation_split(data)[0]
+    chain_pool = np.intersect1d(validation_split(data)[0], known_load_frames(data.frames["val"]))
 
     def total(th, batch, k):
         if not opts.fit_model:

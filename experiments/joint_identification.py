@@ -68,10 +68,11 @@ def score(rig, est, mp, reg, data, stride, with_camera):
     return out
 
 
-# per rig: the strip's steps are cheap (~0.3 s a chain frame), so larger batches; the finger's
-# chain frames cost ~1.5 s each
-JOINT_OPTIONS = {"strip": dict(steps=30, n_chain=8, n_select=24, fit_model=False),
-                 "finger": dict(steps=20, n_chain=4, n_select=12)}
+# per rig: the strip has no frames with known load points (hand pushes only), so its joint
+# steps are regressor steps; a finger chain frame costs ~2 s with its gradient, a selection
+# frame ~1 s
+JOINT_OPTIONS = {"strip": dict(steps=30, n_select=24, checkpoint_every=10, fit_model=False),
+                 "finger": dict(steps=20, n_chain=3, n_select=16, checkpoint_every=10)}
 
 
 def run_rig(rig, data_dir, out_dir, stride, steps, key):

@@ -164,3 +164,18 @@ def test_fit_is_blind_to_truth_files(tmp_path):
         params, hist = idf.fit_regressor(data, jax.random.PRNGKey(0), steps=20)
         fits.append((jax.flatten_util.ravel_pytree(params)[0], hist))
     assert np.array_equal(np.asarray(fits[0][0]), np.asarray(fits[1][0])) and np.array_equal(fits[0][1], fits[1][1])
+
+
+def test_only_frames_with_a_known_load_point_enter_the_chain():
+    """The strip's recordings are hand pushes (unknown point, no force): none of its frames
+    goes through the full chain. The finger's arm frames in contact all have a recorded
+    contact point, and its hand pushes (no force recorded) are left out."""
+    root = idf.Path(__file__).resolve().parent.parent / "datasets"
+    strip = idf.prepare(root / "strip_none")
+    assert all(len(idf.known_load_frames(f)) == 0 for f in strip.frames.values())
+    finger = idf.prepare(root / "finger_none")
+    val = finger.frames["val"]
+    k = idf.known_load_frames(val)
+    assert len(k) > 0 and np.all(val.pad[k] >= 0) and np.all(val.force[k] > idf.CONTACT_N)
+    assert len(idf.known_load_frames(finger.frames["train"])) == 0  # hand pushes, no force-torque sensor
+    assert len(k) < len(val.t)  # approach and retract (no contact) are left out
