@@ -187,7 +187,7 @@ class JointOptions:
     steps: int = 20
     lr_model: float = 0.01      # adam step on log E, log s [-]
     lr_regressor: float = 1e-4
-    n_chain: int = 3            # validation arm / strip frames per step through the full chain
+    n_chain: int = 3            # validation arm frames through the full chain (the same every step)
     n_sweep: int = 2            # finger sweep frames per step (forward model)
     n_regressor: int = 128      # training frames per step for the regressor's targets
     checkpoint_every: int = 5   # also the interval of the selection score
@@ -280,14 +280,22 @@ def selection_score(theta, est: ch.Estimator, data: RigData, idx) -> float:
     return float(per_frame.mean())
 
 
-def _batch(data: RigData, opts: JointOptions, key, step: int, train_xy, chain_pool) -> dict:
+def chain_frames(data: RigData, n: int) -> np.ndarray:
+    """The joint loss's full-chain frames: n frames spread evenly over the validation fit
+    blocks' frames with a known load point -- the same every step, because a frame
+    warm-started from its own last estimate costs ~0.6 s with its gradient and a cold one
+    3-5 s (finger), and because a fixed set gives a deterministic chain term (3 random frames a
+    step made the step losses vary 5x and adam random-walk E and s)."""
+    pool = np.intersect1d(validation_split(data)[0], known_load_frames(data.frames["val"]))
+    return pool[np.linspace(0, len(pool) - 1, min(n, len(pool))).astype(int)] if len(pool) else pool
+
+
+def _batch(data: RigData, opts: JointOptions, key, step: int, train_xy, chain) -> dict:
     rng = np.random.default_rng(np.asarray(jax.random.key_data(jax.random.fold_in(key, step))).astype(np.uint32))
     x, y = train_xy
     i = rng.choice(len(x), min(opts.n_regressor, len(x)), replace=False)
     sweep = rng.choice(sweep_frames(data, 24), opts.n_sweep, replace=False) if "sweep" in data.frames else None
-    n_chain = min(opts.n_chain, len(chain_pool))
-    return {"regressor": (jnp.asarray(x[i]), jnp.asarray(y[i])), "sweep": sweep,
-            "chain": rng.choice(chain_pool, n_chain, replace=False) if n_chain else np.zeros(0, int)}
+    return {"regressor": (jnp.asarray(x[i]), jnp.asarray(y[i])), "sweep": sweep, "chain": chain}
 
 
 def _fingerprint(theta0, opts: JointOptions) -> str:
@@ -328,7 +336,7 @@ def joint_fit(theta0: dict, est: ch.Estimator, data: RigData, opts: JointOptions
                              "remove it to start afresh")
         start, theta, state, history, best = (saved[k] for k in ("step", "theta", "state", "history", "best"))
     warm: dict = {}
-    chain_pool = np.intersect1d(validation_split(data)[0], known_load_frames(data.frames["val"]))
+    chain = chain_frames(data, opts.n_chain)
 
     def total(th, batch, k):
         if not opts.fit_model:
@@ -350,7 +358,7 @@ def joint_fit(theta0: dict, est: ch.Estimator, data: RigData, opts: JointOptions
     train_xy = training_set(data)
     bar = tqdm(range(start, opts.steps), desc=f"joint {data.rig}", unit="step", disable=not progress)
     for step in bar:
-        batch = _batch(data, opts, key, step, train_xy, chain_pool)
+        batch = _batch(data, opts, key, step, train_xy, chain)
         (loss, terms), g = jax.value_and_grad(total, has_aux=True)(theta, batch, jax.random.fold_in(key, 10_000 + step))
         updates, state = opt.update(g, state, theta)
         theta = optax.apply_updates(theta, updates)

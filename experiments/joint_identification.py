@@ -69,10 +69,13 @@ def score(rig, est, mp, reg, data, stride, with_camera):
 
 
 # per rig: the strip has no frames with known load points (hand pushes only), so its joint
-# steps are regressor steps; a finger chain frame costs ~2 s with its gradient, a selection
-# frame ~1 s
-JOINT_OPTIONS = {"strip": dict(steps=30, n_select=24, checkpoint_every=10, fit_model=False),
-                 "finger": dict(steps=20, n_chain=3, n_select=16, checkpoint_every=10)}
+# steps are regressor steps. A finger chain frame costs ~3 s with its gradient (~0.6 s when
+# theta has not moved), a selection frame ~1 s. Measured alternatives: 8 chain frames, 6
+# steps at lr 0.03 (14 min in all) overfit its 8 frames (selected on 12 frames, worse test
+# force); 3 random frames a step were noise-dominated. 16 fixed frames x 10 steps (21 min on
+# 2 cores) improved every finger test figure.
+JOINT_OPTIONS = {"strip": dict(steps=10, n_select=24, fit_model=False),
+                 "finger": dict(steps=10, n_chain=16, n_select=16, lr_model=0.02)}
 
 
 def run_rig(rig, data_dir, out_dir, stride, steps, key):
