@@ -256,10 +256,14 @@ def validation_split(data: RigData) -> tuple[np.ndarray, np.ndarray]:
     return pool[~odd], pool[odd]
 
 
+def _evenly(idx: np.ndarray, n: int) -> np.ndarray:
+    """At most n of the indices idx, spread evenly over them (deterministic)."""
+    return idx[np.linspace(0, len(idx) - 1, min(n, len(idx))).astype(int)] if len(idx) else idx
+
+
 def selection_frames(data: RigData, n: int) -> np.ndarray:
     """n selection-block frames spread evenly over the block (the same every call)."""
-    sel = validation_split(data)[1]
-    return sel[np.linspace(0, len(sel) - 1, min(n, len(sel))).astype(int)] if len(sel) else sel
+    return _evenly(validation_split(data)[1], n)
 
 
 def selection_score(theta, est: ch.Estimator, data: RigData, idx) -> float:
@@ -286,8 +290,7 @@ def chain_frames(data: RigData, n: int) -> np.ndarray:
     warm-started from its own last estimate costs ~0.6 s with its gradient and a cold one
     3-5 s (finger), and because a fixed set gives a deterministic chain term (3 random frames a
     step made the step losses vary 5x and adam random-walk E and s)."""
-    pool = np.intersect1d(validation_split(data)[0], known_load_frames(data.frames["val"]))
-    return pool[np.linspace(0, len(pool) - 1, min(n, len(pool))).astype(int)] if len(pool) else pool
+    return _evenly(np.intersect1d(validation_split(data)[0], known_load_frames(data.frames["val"])), n)
 
 
 def _batch(data: RigData, opts: JointOptions, key, step: int, train_xy, chain) -> dict:
@@ -363,12 +366,12 @@ def joint_fit(theta0: dict, est: ch.Estimator, data: RigData, opts: JointOptions
         updates, state = opt.update(g, state, theta)
         theta = optax.apply_updates(theta, updates)
         history["steps"].append({k: float(v) for k, v in terms.items()} | {"total": float(loss)})
-        bar.set_postfix(loss=f"{float(loss):.3g}", best=f"{best[0]:.3g}@{best[1]}" if best else "-")
         done += 1
         last = step + 1 == opts.steps
         killed = stop_after is not None and done >= stop_after
         if (step + 1) % opts.checkpoint_every == 0 or last:
             consider(step + 1, theta)
+        bar.set_postfix(loss=f"{float(loss):.3g}", best=f"{best[0]:.3g}@{best[1]}" if best else "-")
         if checkpoint is not None and ((step + 1) % opts.checkpoint_every == 0 or last or killed):
             _atomic_write_bytes(Path(checkpoint), pickle.dumps({
                 "fingerprint": fingerprint, "step": step + 1, "theta": jax.device_get(theta),

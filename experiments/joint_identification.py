@@ -25,9 +25,6 @@ from pathlib import Path
 import jax
 import numpy as np
 
-FORCE_RANGE = 5.0  # [N]
-
-
 def position_errors(est_markers, cam_markers, base):
     """Per-marker mean relative error [%] over frames: (n, k, 2) estimated and camera [m]."""
     err = np.linalg.norm(est_markers - cam_markers, axis=-1)
@@ -36,7 +33,8 @@ def position_errors(est_markers, cam_markers, base):
 
 
 def force_error(F_hat, F):
-    c = F > 0.05
+    from calibration.identify import CONTACT_N, FORCE_RANGE
+    c = F > CONTACT_N
     return float(100 * np.mean(np.abs(F_hat[c] - F[c])) / FORCE_RANGE)
 
 
