@@ -294,19 +294,49 @@ def chord_equilibrium(model: Model, params: Params, u: jax.Array, K: jax.Array,
     return u, rn <= tol
 
 
-@partial(jax.jit, static_argnums=(1,))
-def estimate_jit(model: Model, spec: InverseSpec, params: Params, target, known_values, u0, lam0) -> EstimateResult:
-    """One frame (jitted; see `estimate`): Gauss-Newton QP iterations from (u0, lam0)."""
+def gauss_newton(spec: InverseSpec, target, known_values, x0, lam0, aux0, rest, equilibrate, response):
+    """The estimator's Gauss-Newton QP iterations from (x0, lam0), for any discretisation.
+
+    x is the discretisation's state (full: u (n_free,); reduced: q (r,)). equilibrate(lam, x,
+    aux) -> (x_eq, converged) re-equilibrates from the predicted state x (aux: what the last
+    response left, e.g. the factorised tangent); response(lam, x) -> (readout (m,), W (m, n_act),
+    X = dx/dlam (n, n_act), aux) at an equilibrium; rest: the readout (m,) at rest.
+    Returns (x, lam, iterations, status, effector residual (m,))."""
     lb, ub = _bounds(spec, known_values)
     in_range = jnp.all(jnp.isfinite(target)) & jnp.all(jnp.isfinite(known_values)) & jnp.all(
         (known_values >= jnp.asarray(spec.lower)[np.array(spec.known)]) &
         (known_values <= jnp.asarray(spec.upper)[np.array(spec.known)]))
-    rest = readout(model, spec, jnp.zeros_like(model.nodes))
     tol = spec.gn_rtol * (jnp.linalg.norm(target - rest) + 1e-9)
-    lam_start = jnp.clip(lam0, lb, ub)
 
     def body(c):
-        u, lam, k, status, _, K_last = c
+        x, lam, k, status, _, aux = c
+        x_eq, converged = equilibrate(lam, x, aux)
+        d, W, X, aux = response(lam, x_eq)
+        e = d - target
+        P, q = qp_objective_terms(spec, W, e, lam)
+        lam_qp, ok = solve_box_qp(P, q, lb, ub, spec.qp)
+        lam_qp = jnp.where(np.array(spec.known), lb, lam_qp)  # equalities exactly (an interior point meets them to ~1e-12)
+        step = jnp.linalg.norm(W @ (lam_qp - lam))
+        status = jnp.where(~converged, EQUILIBRIUM_FAILED,
+                           jnp.where(~ok, QP_FAILED, jnp.where(step <= tol, CONVERGED,
+                                                               jnp.where(k + 1 >= spec.max_gn_iters, MAX_ITERATIONS, -1))))
+        # only a running frame takes the QP step (a stopped one keeps lam with its
+        # equilibrium); the next equilibrium starts from the first-order prediction
+        running = status == -1
+        lam_next = jnp.where(running, lam_qp, lam)
+        x_next = jnp.where(running, x_eq + X @ (lam_qp - lam), x_eq)
+        return x_next, lam_next, k + 1, status, e, aux
+
+    init = (x0, jnp.clip(lam0, lb, ub), 0, jnp.where(in_range, -1, BAD_INPUT), jnp.full(rest.shape[0], jnp.nan), aux0)
+    x, lam, k, status, e, _ = jax.lax.while_loop(lambda c: c[3] == -1, body, init)
+    # the converged lam satisfies the QP's fixed point: its equilibrium x and residual e match
+    return x, lam, k, status, e
+
+
+@partial(jax.jit, static_argnums=(1,))
+def estimate_jit(model: Model, spec: InverseSpec, params: Params, target, known_values, u0, lam0) -> EstimateResult:
+    """One frame of the full model (jitted; see `estimate`)."""
+    def equilibrate(lam, u, K_last):
         p = with_actuation(model, spec, params, lam)
         # re-equilibrate from the predicted state by chord steps on the last factorised
         # tangent (back-solves only); full Newton if they stall, then from rest (load-stepped)
@@ -315,28 +345,18 @@ def estimate_jit(model: Model, spec: InverseSpec, params: Params, target, known_
                            lambda: fsolver.newton_solve(model, p, u_eq, spec.newton))
         res = jax.lax.cond(res.converged, lambda: res,
                            lambda: fsolver.newton_solve(model, p, jnp.zeros_like(u), spec.newton))
-        K = tangent_values(model, res.u, p)
-        d, W, X = effector_response(model, spec, p, res.u, K)
-        e = d - target
-        P, q = qp_objective_terms(spec, W, e, lam)
-        x, ok = solve_box_qp(P, q, lb, ub, spec.qp)
-        x = jnp.where(np.array(spec.known), lb, x)  # equalities exactly (an interior point meets them to ~1e-12)
-        step = jnp.linalg.norm(W @ (x - lam))
-        status = jnp.where(~res.converged, EQUILIBRIUM_FAILED,
-                           jnp.where(~ok, QP_FAILED, jnp.where(step <= tol, CONVERGED,
-                                                               jnp.where(k + 1 >= spec.max_gn_iters, MAX_ITERATIONS, -1))))
-        # only a running frame takes the QP step (a stopped one keeps lam with its
-        # equilibrium); the next Newton solve starts from the first-order prediction
-        running = status == -1
-        lam_next = jnp.where(running, x, lam)
-        u_next = jnp.where(running, res.u + X @ (x - lam), res.u)
-        return u_next, lam_next, k + 1, status, e, K
+        return res.u, res.converged
 
-    m = rest.shape[0]
+    def response(lam, u):
+        p = with_actuation(model, spec, params, lam)
+        K = tangent_values(model, u, p)
+        d, W, X = effector_response(model, spec, p, u, K)
+        return d, W, X, K
+
+    lam_start = jnp.clip(lam0, *_bounds(spec, known_values))
     K0 = tangent_values(model, u0, with_actuation(model, spec, params, lam_start))
-    init = (u0, lam_start, 0, jnp.where(in_range, -1, BAD_INPUT), jnp.full(m, jnp.nan), K0)
-    u, lam, k, status, e, _ = jax.lax.while_loop(lambda c: c[3] == -1, body, init)
-    # the converged lam satisfies the QP's fixed point: its equilibrium u and residual e match
+    rest = readout(model, spec, jnp.zeros_like(model.nodes))
+    u, lam, k, status, e = gauss_newton(spec, target, known_values, u0, lam0, K0, rest, equilibrate, response)
     markers = effector_positions(model, full_displacement(model, u), "markers")
     return EstimateResult(lam, u, markers, e, k, status)
 

@@ -66,7 +66,18 @@ def scale_loads(params: Params, t) -> Params:
 
 
 def _newton(model: Model, params: Params, u0: jax.Array, opts: NewtonOptions) -> EquilibriumResult:
-    """Newton iterations over adaptive load steps in one while_loop (see NewtonOptions).
+    """Newton on the full model: sparse tangent, factorised by `opts.linear_solver`."""
+    def direction(u, p, r):
+        return linsolve.solve(model.static, tangent_values(model, u, p), -r, method=opts.linear_solver)
+    return newton_loop(lambda u, p: energy(model, u, p), lambda u, p: residual(model, u, p), direction,
+                       params, u0, opts)
+
+
+def newton_loop(energy_fn, residual_fn, direction_fn, params: Params, u0: jax.Array,
+                opts: NewtonOptions) -> EquilibriumResult:
+    """Newton iterations over adaptive load steps in one while_loop (see NewtonOptions), for
+    any discretisation given as energy_fn(u, p) [J], residual_fn(u, p) (n,) [N] and
+    direction_fn(u, p, r) = -K(u)^-1 r [m] (the full model; the reduced one of `reduced`).
 
     Globalisation. Slender bodies: the linearised first step stretches the body (the energy
     rises by orders of magnitude) although full Newton steps then converge quadratically; an
@@ -80,11 +91,11 @@ def _newton(model: Model, params: Params, u0: jax.Array, opts: NewtonOptions) ->
     `max_step_iters`.
     """
     dtype = u0.dtype
-    ref = jnp.linalg.norm(residual(model, jnp.zeros_like(u0), params))
+    ref = jnp.linalg.norm(residual_fn(jnp.zeros_like(u0), params))
     tol = opts.rtol * ref
 
     def finite_energy(u, p):
-        e = energy(model, u, p)
+        e = energy_fn(u, p)
         return jnp.where(jnp.isfinite(e), e, jnp.inf)
 
     def line_search(u, du, e0, slope, p, monotone):
@@ -123,7 +134,7 @@ def _newton(model: Model, params: Params, u0: jax.Array, opts: NewtonOptions) ->
         t = jnp.minimum(c["t_acc"] + c["dt"], 1.0)
         p = scale_loads(params, t)
         u, k = c["u"], c["k"]
-        r = residual(model, u, p)
+        r = residual_fn(u, p)
         rn = jnp.linalg.norm(r)
         # round-off floor: Newton no longer halves |r|, and |r| is small against the load or
         # the last step was at round-off level against u (tiny loads, where |f_ext| is itself
@@ -146,8 +157,7 @@ def _newton(model: Model, params: Params, u0: jax.Array, opts: NewtonOptions) ->
             return new_step(c, un, ndt, jnp.where(ndt < opts.min_load_step, FAILED, RUNNING))
 
         def step(c):
-            K = tangent_values(model, u, p)
-            du = linsolve.solve(model.static, K, -r, method=opts.linear_solver)
+            du = direction_fn(u, p, r)
             e = finite_energy(u, p)
             slope = jnp.dot(r, du)  # directional derivative of Pi along du (< 0 for descent)
             grew = c["free"] & (k > 0) & ~(jnp.linalg.norm(du) <= jnp.linalg.norm(c["du_back"]))
