@@ -1,6 +1,7 @@
 """Benchmark of the per-frame estimator on a smoothly varying sequence of each device.
 
     python -m experiments.bench_estimate [--frames 300] [--qp clarabel] [--devices strip finger]
+                                         [--reduced-qp jax] [--no-reduced]
 
 Ground truth comes from the forward model on the same mesh: the finger under a pressure ramp
 (0 -> 1.5 kPa x pressure scale) with a contact force rising to 5 N and back at its mid pad; the
@@ -11,10 +12,17 @@ device, dofs, estimate_hz (frames per second after warm-up, QP included), gauss_
 (median per frame), tip_error_pct (mean tip-marker error / tip distance to the base point),
 force_error_pct (finger: mean |F_est - F| / 5 N), w_condition (cond W at the last frame),
 qp_backend, frames, status counts, and a profile of one frame's parts (ms).
+
+Each device then gets a second row, "<device> (reduced)": the same sequence, spec and truth
+estimated on a reduced-order model of the same mesh (`fem_jax.reduced`: POD + ECSW, trained on
+full-order equilibria at actuation samples uniform in the estimator's box -- the strip's
+shrunk to its working range -- never on the sequence), with its modes, kept quadrature
+points, training time, and its estimate's distance to the full model's (tip, force).
 """
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 import time
@@ -97,7 +105,27 @@ def _summary(device, model, spec, params, results, wall, U_true, extra=None):
     return row
 
 
-def bench_finger(frames, qp):
+def _reduced_row(device, model, spec, params, targets, known, U_true, full_results, train_kw, extra_fn=None):
+    """Train a reduced model for spec, run the same sequence on it, summarise against the
+    truth and against the full model's estimates."""
+    from fem_jax import reduced as rd
+    t = time.perf_counter()
+    rm = rd.build_reduced(model, spec, params, **train_kw)
+    train_s = time.perf_counter() - t
+    results, wall = _timed_sequence(rm, spec, params, targets, known)
+    tip_full = np.array([np.asarray(r.markers)[-1] for r in full_results])
+    tip_red = np.array([np.asarray(r.markers)[-1] for r in results])
+    length = float(np.ptp(np.asarray(model.nodes)[:, 0]))
+    extra = dict(n_modes=rm.static.n_modes, n_quadrature_points=rm.static.n_points,
+                 of_quadrature_points=int(model.cells.shape[0] * model.qweights.shape[1]),
+                 train_s=round(train_s, 1), training_samples=rm.static.n_snapshots,
+                 pod_error=rm.static.pod_error, ecsw_error=rm.static.ecsw_error,
+                 tip_vs_full_estimate_pct_of_length=round(100 * float(np.linalg.norm(tip_red - tip_full, axis=1).max()) / length, 5))
+    extra.update(extra_fn(results) if extra_fn else {})
+    return _summary(f"{device} (reduced)", model, spec, params, results, wall, U_true, extra)
+
+
+def bench_finger(frames, qp, reduced_qp=None):
     model = dv.finger_model()
     p = fj.make_params(model, **dv.FINGER_MATERIAL)
     spec = dv.finger_spec(model, p, pad="x42mm", qp=qp)
@@ -114,10 +142,17 @@ def bench_finger(frames, qp):
     row = _summary("finger", model, spec, p, results, wall, U_true,
                    dict(force_error_pct=round(100 * float(np.mean(np.abs(f_est - force))) / 5.0, 5)))
     row["profile"] = _profile(model, spec, truth(frames // 2), results[frames // 2].u)
-    return row
+    rows = [row]
+    if reduced_qp:
+        force_err = lambda res: dict(force_error_pct=round(100 * float(np.mean(np.abs(
+            np.array([float(r.lam[1]) for r in res]) - force))) / 5.0, 5), force_vs_full_estimate_pct=round(
+            100 * float(np.max(np.abs(np.array([float(r.lam[1]) for r in res]) - f_est))) / 5.0, 5))
+        rows.append(_reduced_row("finger", model, dataclasses.replace(spec, qp=reduced_qp), p, targets, known, U_true,
+                                 results, FINGER_TRAINING, force_err))
+    return rows
 
 
-def bench_strip(frames, qp):
+def bench_strip(frames, qp, reduced_qp=None):
     g = dv.StripGeometry()
     extra = (Pad("t50mm", (0.050, g.width / 2, 0.0), (0.0, 0.0, -1.0), g.pad_radius),
              Pad("t100mm", (0.100, g.width / 2, 0.0), (0.0, 0.0, -1.0), g.pad_radius))
@@ -140,7 +175,20 @@ def bench_strip(frames, qp):
                    dict(sensed_angle_residual_rad=sensed, actuators=list(spec.actuators),
                         w_condition_six_pads_at_rest=float(np.linalg.cond(np.asarray(W6)))))
     row["profile"] = _profile(model, spec, truth(frames // 4), results[frames // 4].u)
-    return row
+    rows = [row]
+    if reduced_qp:
+        # the estimator's box is +-1 N a pad, 120x the force of the nominal 20 % tip deflection:
+        # train on the working range, each pad within +-3x the nominal force
+        train = dict(STRIP_TRAINING, fraction=3 * dv.strip_nominal_force() / spec.upper[0])
+        rows.append(_reduced_row("strip", model, dataclasses.replace(spec, qp=reduced_qp), p, targets,
+                                 np.zeros((frames, 0)), U_true, results, train))
+    return rows
+
+
+# reduced-model training (fem_jax.reduced.build_reduced): samples of the actuation box and the
+# tolerances of the basis (relative projection error) and of ECSW (relative force-fit error)
+STRIP_TRAINING = dict(n_samples=48, pod_tol=1e-4, ecsw_tol=1e-3)
+FINGER_TRAINING = dict(n_samples=36, pod_tol=1e-4, ecsw_tol=1e-4)
 
 
 def main(argv=None):
@@ -148,10 +196,14 @@ def main(argv=None):
     ap.add_argument("--frames", type=int, default=300)
     ap.add_argument("--qp", default="clarabel", choices=inv.QP_BACKENDS)
     ap.add_argument("--devices", nargs="+", default=["strip", "finger"])
+    ap.add_argument("--reduced-qp", default="jax", choices=inv.QP_BACKENDS,
+                    help="QP backend of the reduced-model rows (Clarabel's host round trip is ~2 ms)")
+    ap.add_argument("--no-reduced", action="store_true", help="skip the reduced-model rows")
     a = ap.parse_args(argv)
     for device in a.devices:
-        row = (bench_strip if device == "strip" else bench_finger)(a.frames, a.qp)
-        print(json.dumps(row), flush=True)
+        rows = (bench_strip if device == "strip" else bench_finger)(a.frames, a.qp, None if a.no_reduced else a.reduced_qp)
+        for row in rows:
+            print(json.dumps(row), flush=True)
 
 
 if __name__ == "__main__":

@@ -34,7 +34,8 @@ import numpy as np
 
 from . import linsolve
 from . import solver as fsolver
-from .model import Model, Params, effector_angles, effector_positions, full_displacement, residual, tangent_values
+from .model import (Model, Params, effector_element_displacements, effector_positions, embedded_angles,
+                    embedded_positions, full_displacement, residual, tangent_values)
 
 QP_BACKENDS = ("clarabel", "jax")
 # status codes of an estimate (EstimateResult.status)
@@ -107,10 +108,15 @@ def with_actuation(model: Model, spec: InverseSpec, params: Params, lam: jax.Arr
 def readout(model: Model, spec: InverseSpec, U: jax.Array) -> jax.Array:
     """Effector vector (m,) of the nodal displacement U (n_nodes, 3): angles [rad] or the
     bending-plane (x, z) positions [m] of the effector points, flattened point by point."""
+    return readout_local(model, spec, effector_element_displacements(model, U, spec.effector))
+
+
+def readout_local(model: Model, spec: InverseSpec, ue: jax.Array) -> jax.Array:
+    """`readout` from the effector points' element displacements ue (k, n_en, 3) [m]."""
     if spec.readout == "angles":
-        return effector_angles(model, U, spec.effector)
+        return embedded_angles(model, spec.effector, ue)
     if spec.readout == "positions":
-        return effector_positions(model, U, spec.effector)[:, (0, 2)].ravel()
+        return embedded_positions(model, spec.effector, ue)[:, (0, 2)].ravel()
     raise ValueError(f"unknown readout {spec.readout!r}; 'angles' or 'positions'")
 
 
@@ -200,9 +206,16 @@ def solve_box_qp_jax(P, q, lb, ub):
         feasible = finite & jnp.all(x >= lb - tol) & jnp.all(x <= ub + tol) & jnp.all(jnp.isfinite(x))
         return x, feasible, 0.5 * x @ P @ x + q @ x
 
-    xs, feasible, obj = jax.vmap(candidate)(jnp.asarray(patterns))
-    best = jnp.argmin(jnp.where(feasible, obj, jnp.inf))
-    return jnp.clip(xs[best], lb, ub), feasible[best]
+    def enumerate_faces():
+        xs, feasible, obj = jax.vmap(candidate)(jnp.asarray(patterns))
+        best = jnp.argmin(jnp.where(feasible, obj, jnp.inf))
+        return jnp.clip(xs[best], lb, ub), feasible[best]
+
+    # the usual frame has no active bound: the stationary point with only the pinned (lb = ub)
+    # components fixed is then feasible and, the QP being convex, the minimiser -- skip the
+    # 3^n enumeration
+    x, feasible, _ = candidate(jnp.where(lb == ub, 0, 1).astype(jnp.int32))
+    return jax.lax.cond(feasible, lambda: (jnp.clip(x, lb, ub), feasible), enumerate_faces)
 
 
 def _clarabel_host(P, q, lb, ub):
@@ -267,30 +280,37 @@ def _bounds(spec: InverseSpec, known_values):
 # ---------------------------------------------------------------- the estimator
 
 
-def chord_equilibrium(model: Model, params: Params, u: jax.Array, K: jax.Array,
-                      opts: fsolver.NewtonOptions, max_steps: int = 6):
-    """Equilibrium by chord (modified Newton) steps u <- u - K^-1 r(u) with a fixed tangent K
-    (CSC data) whose factorisation the linear solver keeps: each step is a residual and a
-    back-solve. Worth it only when u starts close (a predicted state) and K is still
-    representative: the steps stop as soon as one fails to halve the residual (the slender
-    strip's tangent changes too fast), and the best point is returned for Newton to finish.
-    Returns (u, ok) with ok when ||r|| <= opts.rtol ||f_ext||."""
-    tol = opts.rtol * jnp.linalg.norm(residual(model, jnp.zeros_like(u), params))
-
+def local_steps(residual_fn, solve_fn, u, tol, max_steps: int = 6):
+    """Undamped steps u <- u - solve_fn(u, r(u)) from a close (predicted) state, while each
+    halves the residual: chord steps when solve_fn applies a kept factorisation (a residual
+    and a back-solve each; worth it while that tangent is still representative -- the slender
+    strip's changes too fast), Newton steps when it solves with the tangent at u. The steps
+    stop at the first that fails to halve ||r|| and the best point is returned for the
+    globalised Newton loop to finish. Returns (u, ||r(u)||)."""
     def cond(c):
         _, rn, _, k, contracting = c
         return (rn > tol) & (k < max_steps) & contracting
 
     def body(c):
         u, rn, r, k, _ = c
-        un = u - linsolve.solve(model.static, K, r, method=opts.linear_solver)
-        rr = residual(model, un, params)
+        un = u - solve_fn(u, r)
+        rr = residual_fn(un)
         rnn = jnp.linalg.norm(rr)
         better = rnn <= 0.5 * rn  # finite and contracting
         return (jnp.where(better, un, u), jnp.where(better, rnn, rn), jnp.where(better, rr, r), k + 1, better)
 
-    r0 = residual(model, u, params)
+    r0 = residual_fn(u)
     u, rn, _, _, _ = jax.lax.while_loop(cond, body, (u, jnp.linalg.norm(r0), r0, 0, jnp.isfinite(jnp.linalg.norm(r0))))
+    return u, rn
+
+
+def chord_equilibrium(model: Model, params: Params, u: jax.Array, K: jax.Array,
+                      opts: fsolver.NewtonOptions, max_steps: int = 6):
+    """Chord `local_steps` on the full model with the tangent K (CSC data) whose factorisation
+    the linear solver keeps. Returns (u, ok) with ok when ||r|| <= opts.rtol ||f_ext||."""
+    tol = opts.rtol * jnp.linalg.norm(residual(model, jnp.zeros_like(u), params))
+    u, rn = local_steps(lambda w: residual(model, w, params),
+                        lambda _, r: linsolve.solve(model.static, K, r, method=opts.linear_solver), u, tol, max_steps)
     return u, rn <= tol
 
 
@@ -391,22 +411,27 @@ def estimate(model: Model, spec: InverseSpec, params: Params, target, known_valu
              check: bool = True) -> EstimateResult:
     """Estimate one frame: shape targets (m,) and known actuation -> actuation, shape.
 
+    model: the full Model, or a `reduced.ReducedModel` of it (same spec, same result fields;
+    its u is the full state V q).
+
     target: readout values (angles [rad] or flattened (x, z) positions [m]); known_values:
     the known actuators' values in spec order (e.g. the pressure [Pa]); previous: the last
     frame's result (warm start of u and lam). Raises ValueError on bad input (check=True);
     otherwise bad input gives status BAD_INPUT. A result whose status is not CONVERGED is
     not an estimate: the caller must look at `status`.
     """
+    from .reduced import ReducedModel, estimate_reduced_jit
+    full = model.full if isinstance(model, ReducedModel) else model
     if check:
-        target, known_values = validate_frame(model, spec, target, known_values)
+        target, known_values = validate_frame(full, spec, target, known_values)
     params = fsolver.canonical_params(params)
     dtype = params.E.dtype
     if previous is None:
-        u0, lam0 = jnp.zeros(model.static.n_free, dtype), actuation_of(model, spec, params)
+        u0, lam0 = jnp.zeros(full.static.n_free, dtype), actuation_of(full, spec, params)
     else:
         u0, lam0 = previous.u, previous.lam
-    return estimate_jit(model, spec, params, jnp.asarray(target, dtype), jnp.asarray(known_values, dtype).reshape(-1),
-                        u0, lam0)
+    run = estimate_reduced_jit if isinstance(model, ReducedModel) else estimate_jit
+    return run(model, spec, params, jnp.asarray(target, dtype), jnp.asarray(known_values, dtype).reshape(-1), u0, lam0)
 
 
 def estimate_sequence(model, spec, params, targets, known_values, progress: bool = True) -> list[EstimateResult]:

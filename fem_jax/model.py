@@ -31,7 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .element import TRI_QUAD_POINTS, TRI_QUAD_WEIGHTS, element_geometry, tet_shape, tri_shape
-from .materials import check_material, energy_density, first_piola
+from .materials import check_material, energy_density, first_piola, material_tangent
 from .mesh import SYMMETRY_SETS, Mesh, MeshError, boundary_faces, check_mesh, embed_points, face_centroids_normals
 
 
@@ -284,10 +284,10 @@ def _tet_energy(material, u_e, dNdX, w, E, nu):
 
 def _tet_hessian(material, u_e, dNdX, w, E, nu):
     """Element stiffness (3 n_en, 3 n_en): sum_q w_q B_q^T C(F_q) B_q with the material
-    tangent C = dP/dF (9 x 9) by forward-mode autodiff of the closed-form stress -- far cheaper than differentiating the
+    tangent C = dP/dF (9 x 9, `material_tangent`) -- far cheaper than differentiating the
     element energy twice with respect to all 3 n_en dofs."""
     F = _deformation_gradients(u_e, dNdX)
-    C = jax.vmap(jax.jacfwd(first_piola, argnums=1), in_axes=(None, 0, None, None))(material, F, E, nu)
+    C = material_tangent(material, F, E, nu)
     # dF_ij / du_ak = delta_ik dN_a/dX_j
     K = jnp.einsum("q,qijkl,qaj,qbl->aibk", w, C, dNdX, dNdX)
     n = u_e.shape[0] * 3
@@ -391,28 +391,49 @@ def tangent_values(model: Model, u: jax.Array, params: Params) -> jax.Array:
 # ---------------------------------------------------------------- effectors
 
 
-def effector_positions(model: Model, u_full: jax.Array, name: str) -> jax.Array:
-    """Current positions (k, 3) [m] of the embedded point set `name` (SOFA PositionEffector)."""
+def effector_element_displacements(model: Model, u_full: jax.Array, name: str) -> jax.Array:
+    """(k, n_en, 3) [m]: the displacement of the element holding each point of set `name`."""
+    return u_full[model.cells[model.effectors[name][0]]]
+
+
+def embedded_positions(model: Model, name: str, ue: jax.Array) -> jax.Array:
+    """Positions (k, 3) [m] of the points of set `name` from their elements' displacements ue
+    (k, n_en, 3) (see `effector_element_displacements`)."""
     elem, N, _ = model.effectors[name]
-    x = (model.nodes + u_full)[model.cells[elem]]  # (k, n_en, 3)
-    return jnp.einsum("ka,kai->ki", N, x)
+    return jnp.einsum("ka,kai->ki", N, model.nodes[model.cells[elem]] + ue)
 
 
-def effector_tangents(model: Model, u_full: jax.Array, name: str, direction=(1.0, 0.0, 0.0)) -> jax.Array:
-    """Deformed images F d (k, 3) of a reference material direction d at the embedded points."""
-    elem, _, dNdX = model.effectors[name]
-    ue = u_full[model.cells[elem]]
+def embedded_tangents(model: Model, name: str, ue: jax.Array, direction=(1.0, 0.0, 0.0)) -> jax.Array:
+    """Deformed images F d (k, 3) of a reference material direction d at the points of set
+    `name`, from their elements' displacements ue (k, n_en, 3)."""
+    _, _, dNdX = model.effectors[name]
     d = jnp.asarray(direction, float)
     return d[None, :] + jnp.einsum("kai,kaj,j->ki", ue, dNdX, d)
 
 
-def effector_angles(model: Model, u_full: jax.Array, name: str, plane=(0, 2)) -> jax.Array:
-    """Orientation (k,) [rad] of the sensor-line tangent in a bending plane, atan2(t_b, t_a).
+def embedded_angles(model: Model, name: str, ue: jax.Array, plane=(0, 2)) -> jax.Array:
+    """Orientation (k,) [rad] of the sensor-line tangent in a bending plane, atan2(t_b, t_a),
+    from the elements' displacements ue (k, n_en, 3).
 
     Zero at rest for a line along the plane's first axis; atan2 of the tangent has a finite
     gradient at the rest state (a polar decomposition or SVD of F would not)."""
-    t = effector_tangents(model, u_full, name)
+    t = embedded_tangents(model, name, ue)
     return jnp.arctan2(t[:, plane[1]], t[:, plane[0]])
+
+
+def effector_positions(model: Model, u_full: jax.Array, name: str) -> jax.Array:
+    """Current positions (k, 3) [m] of the embedded point set `name` (SOFA PositionEffector)."""
+    return embedded_positions(model, name, effector_element_displacements(model, u_full, name))
+
+
+def effector_tangents(model: Model, u_full: jax.Array, name: str, direction=(1.0, 0.0, 0.0)) -> jax.Array:
+    """Deformed images F d (k, 3) of a reference material direction d at the embedded points."""
+    return embedded_tangents(model, name, effector_element_displacements(model, u_full, name), direction)
+
+
+def effector_angles(model: Model, u_full: jax.Array, name: str, plane=(0, 2)) -> jax.Array:
+    """`embedded_angles` of the nodal displacement u_full (n_nodes, 3)."""
+    return embedded_angles(model, name, effector_element_displacements(model, u_full, name), plane)
 
 
 def constraint_length_error(model: Model, u_full: jax.Array) -> jax.Array:

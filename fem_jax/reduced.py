@@ -1,0 +1,385 @@
+"""A reduced-order model of the same FEM for the per-frame estimator: Galerkin projection on
+a POD basis with ECSW hyper-reduction.
+
+The free displacement is u = V q with V (n_free, r) orthonormal, and the reduced total
+potential energy keeps the full model's terms, each evaluated on the few pieces that ECSW
+chose, with non-negative weights:
+
+    Pi_r(q) = s [ sum_{g in G} xi_g w_g psi(I + B_g q)  -  p (v(q) - v(0)) ]
+            + sum_b bar_b(V_b q)  -  f . (P q)  -  rho g . (G q)
+
+B_g = dF/dq at a kept quadrature point (constant), xi_g >= 0 its ECSW weight; v(q) the
+chamber volume, which is a cubic polynomial of the nodal positions and so of q: its
+coefficient tensors (r, r^2, r^3) are computed once and the pressure term is exact; V_b the
+basis rows at a constraint-layer segment's nodes (few: kept exactly); P, G the projected unit
+pad loads and nodal volumes. The residual is dPi_r/dq (r,), the tangent (r, r) is
+sum_g xi_g w_g B_g^T C(F_g) B_g plus the exact volume and segment Hessians, so a Newton step is
+a dense r x r solve and no step touches the full mesh. Energy, residual and tangent are the
+projections of the full model's exactly when every quadrature point has weight 1 (tested).
+
+Training (`build_reduced`): full-order equilibria at sampled actuation values (uniform in the
+inverse problem's box, or a fraction of it) and their sensitivities du/dlam are the
+snapshots; POD keeps the modes needed for a relative projection error below `pod_tol`;
+ECSW (energy-conserving sampling and weighting, Farhat et al. 2014) fits the reduced internal
+forces of the projected snapshots by a greedy non-negative least-squares selection of
+quadrature points to `ecsw_tol`.
+
+The reduced model only represents shapes near the span of its training: its error against the
+full model is measured (`experiments.bench_estimate`), not assumed.
+"""
+from __future__ import annotations
+
+import sys
+from dataclasses import dataclass, field
+from functools import partial
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from scipy.optimize import nnls
+
+from . import inverse as inv
+from . import solver as fsolver
+from .materials import energy_density, first_piola, material_tangent
+from .model import Model, Params, _bar_energy, chamber_volume, embedded_positions, full_displacement
+
+
+@dataclass(frozen=True, eq=False)
+class ReducedStatic:
+    """Host-side facts of a reduced model (hashed by identity): training summary."""
+
+    n_modes: int
+    n_points: int            # quadrature points ECSW kept (of the full model's n_el x n_q)
+    pod_error: float         # relative projection error of the snapshots [-]
+    ecsw_error: float        # relative reduced-force fit error on the training states [-]
+    n_snapshots: int
+    info: dict = field(default_factory=dict)
+
+
+@jax.tree_util.register_dataclass
+@dataclass(frozen=True)
+class ReducedModel:
+    """Arrays of the reduced energy (see the module docstring); `full` is the full model the
+    basis lives in (its readouts and markers are used unchanged)."""
+
+    full: Model
+    V: jax.Array            # (n_free, r) orthonormal basis
+    gp_B: jax.Array         # (g, 3, 3, r) dF/dq at the kept quadrature points [1/m]
+    gp_w: jax.Array         # (g,) ECSW weight x quadrature weight [m^3]
+    vol_1: jax.Array        # (r,) chamber volume v(q) = v(0) + vol_1 q + vol_2[q, q] + vol_3[q, q, q] [m^3]
+    vol_2: jax.Array        # (r, r) (symmetric)
+    vol_3: jax.Array        # (r, r, r) (symmetric)
+    bar_x0: jax.Array       # (n_bars, 2, 3)
+    bar_V: jax.Array        # (n_bars, 6, r)
+    pad_r: jax.Array        # (n_pads, r) projected unit pad loads [N]
+    grav_r: jax.Array       # (3, r) projected nodal volumes per axis [m^3]
+    eff_V: dict             # point-set name -> (k, n_en, 3, r) basis at each point's element
+    static: ReducedStatic = field(metadata=dict(static=True))
+
+
+def _dof_rows(conn: np.ndarray) -> np.ndarray:
+    """Flat dof indices (k, 3 n) of connectivity conn (k, n)."""
+    return (3 * conn[:, :, None] + np.arange(3)).reshape(len(conn), -1)
+
+
+def _full_basis(model: Model, V: np.ndarray) -> np.ndarray:
+    """(3 n_nodes, r): V on the free dofs, zero on the held ones."""
+    B = np.zeros((3 * model.nodes.shape[0], V.shape[1]))
+    B[np.asarray(model.free)] = V
+    return B
+
+
+def gauss_point_operators(model: Model, B: np.ndarray) -> np.ndarray:
+    """dF/dq (n_el n_q, 3, 3, r) at every quadrature point (element-major) for the full-dof
+    basis B (3 n_nodes, r): dF_ij/dq = sum_a B[(a, i), :] dN_a/dX_j -- constant, so that
+    F = I + B_g q needs no element gathers."""
+    cells = np.asarray(model.cells)
+    el_V = B[_dof_rows(cells)].reshape(len(cells), -1, 3, B.shape[1])  # (n_el, n_en, 3, r)
+    return np.einsum("eair,eqaj->eqijr", el_V, np.asarray(model.dNdX)).reshape(-1, 3, 3, B.shape[1])
+
+
+def _volume_tensors(model: Model, V: np.ndarray):
+    """Taylor coefficients at q = 0 of the chamber volume v(V q), a cubic: exact."""
+    r = V.shape[1]
+    if not model.chamber.shape[0]:
+        return np.zeros(r), np.zeros((r, r)), np.zeros((r, r, r))
+    Vj = jnp.asarray(V)
+    v = lambda q: chamber_volume(model, full_displacement(model, Vj @ q))
+    z = jnp.zeros(r)
+    return (np.asarray(jax.grad(v)(z)), 0.5 * np.asarray(jax.hessian(v)(z)),
+            np.asarray(jax.jacfwd(jax.hessian(v))(z)) / 6.0)
+
+
+def assemble_reduced(model: Model, V, points, point_w, static: ReducedStatic) -> ReducedModel:
+    """The ReducedModel of basis V (n_free, r) keeping quadrature points `points` (indices into
+    the element-major n_el x n_q points) at ECSW weights point_w (weight 1 everywhere
+    reproduces the full model's projection exactly)."""
+    V = np.asarray(V, float)
+    r = V.shape[1]
+    B = _full_basis(model, V)
+    cells, bars = np.asarray(model.cells), np.asarray(model.bars)
+    nodes = np.asarray(model.nodes)
+    points = np.asarray(points, int)
+    pad_load = np.einsum("kn,ki->kni", np.asarray(model.pad_weights), np.asarray(model.pad_dirs)).reshape(
+        len(model.static.pad_names), -1)
+    vol = np.asarray(model.nodal_volume)
+    grav = np.stack([np.kron(vol, np.eye(3)[i]) for i in range(3)])
+    vol_1, vol_2, vol_3 = _volume_tensors(model, V)
+    gp_B = gauss_point_operators(model, B)[points]
+    gp_w = np.asarray(point_w, float) * np.asarray(model.qweights).reshape(-1)[points]
+    return ReducedModel(
+        full=model, V=jnp.asarray(V), gp_B=jnp.asarray(gp_B), gp_w=jnp.asarray(gp_w),
+        vol_1=jnp.asarray(vol_1), vol_2=jnp.asarray(vol_2), vol_3=jnp.asarray(vol_3),
+        bar_x0=jnp.asarray(nodes[bars] if len(bars) else np.zeros((0, 2, 3))),
+        bar_V=jnp.asarray(B[_dof_rows(bars)] if len(bars) else np.zeros((0, 6, r))),
+        pad_r=jnp.asarray(pad_load @ B), grav_r=jnp.asarray(grav @ B),
+        eff_V={name: jnp.asarray(B[_dof_rows(cells[np.asarray(e)])].reshape(len(e), -1, 3, r))
+               for name, (e, _, _) in model.effectors.items()}, static=static)
+
+
+# ---------------------------------------------------------------- energy, residual, tangent
+
+
+def _local(Vloc, q, shape):
+    return jnp.einsum("kir,r->ki", Vloc, q).reshape((Vloc.shape[0],) + shape)
+
+
+def _gp_F(rm: ReducedModel, q):
+    """Deformation gradients (g, 3, 3) at the kept quadrature points."""
+    g, r = rm.gp_B.shape[0], q.shape[0]
+    return jnp.eye(3) + (rm.gp_B.reshape(-1, r) @ q).reshape(g, 3, 3)  # 2-D product: XLA's batched one is slow
+
+
+def _rest_energy(rm: ReducedModel, q: jax.Array, params: Params) -> jax.Array:
+    """Pi_r without the body's strain energy: chamber pressure, layer, dead loads [J]."""
+    e = -params.forces @ (rm.pad_r @ q) - params.density * params.gravity @ (rm.grav_r @ q)
+    dv = rm.vol_1 @ q + q @ rm.vol_2 @ q + jnp.einsum("ijk,i,j,k->", rm.vol_3, q, q, q)
+    e = e - params.scale * params.pressure * dv
+    if rm.bar_x0.shape[0]:
+        e = e + jnp.sum(jax.vmap(_bar_energy, in_axes=(0, 0, None))(
+            rm.bar_x0 + _local(rm.bar_V, q, (2, 3)), rm.full.bar_l0, rm.full.bar_EA))
+    return e
+
+
+def reduced_energy(rm: ReducedModel, q: jax.Array, params: Params) -> jax.Array:
+    """Pi_r(q) [J] of the reduced coordinates q (r,)."""
+    psi = jax.vmap(energy_density, in_axes=(None, 0, None, None))(
+        rm.full.static.material, _gp_F(rm, q), params.E, params.nu)
+    return params.scale * jnp.dot(rm.gp_w, psi) + _rest_energy(rm, q, params)
+
+
+def reduced_residual(rm: ReducedModel, q: jax.Array, params: Params) -> jax.Array:
+    """dPi_r/dq (r,): s sum_g w_g B_g^T P(F_g) (closed-form stress) plus the other terms'
+    gradient."""
+    P = jax.vmap(first_piola, in_axes=(None, 0, None, None))(rm.full.static.material, _gp_F(rm, q), params.E, params.nu)
+    body = rm.gp_B.reshape(-1, q.shape[0]).T @ (rm.gp_w[:, None, None] * P).reshape(-1)
+    return params.scale * body + jax.grad(_rest_energy, argnums=1)(rm, q, params)
+
+
+def _project(Vloc, H, w):
+    """sum_k w_k Vloc_k^T H_k Vloc_k (r, r) of local Hessians H (k, n, n)."""
+    return jnp.einsum("k,kir,kij,kjs->rs", w, Vloc, H, Vloc)
+
+
+def reduced_tangent(rm: ReducedModel, q: jax.Array, params: Params) -> jax.Array:
+    """d^2 Pi_r / dq^2 (r, r): sum_g w_g B_g^T C(F_g) B_g with the material tangent C = dP/dF
+    (9 x 9, `materials.material_tangent`) -- one matrix product over all
+    kept quadrature points -- plus the exact chamber-volume and segment Hessians."""
+    r = q.shape[0]
+    C = material_tangent(rm.full.static.material, _gp_F(rm, q), params.E, params.nu).reshape(-1, 9, 9)
+    B = rm.gp_B.reshape(-1, 9, r)
+    CB = sum(C[:, :, j, None] * B[:, None, j, :] for j in range(9)).reshape(-1, r)  # unrolled: 2x XLA's batched dot
+    K = params.scale * ((rm.gp_w[:, None, None] * B).reshape(-1, r).T @ CB)
+    K = K - params.scale * params.pressure * (2.0 * rm.vol_2 + 6.0 * rm.vol_3 @ q)  # exact volume Hessian
+    if rm.bar_x0.shape[0]:
+        x = (rm.bar_x0 + _local(rm.bar_V, q, (2, 3))).reshape(-1, 6)
+        Hb = jax.vmap(jax.hessian(lambda xb, l0: _bar_energy(xb.reshape(2, 3), l0, rm.full.bar_EA)))(x, rm.full.bar_l0)
+        K = K + _project(rm.bar_V, Hb, jnp.ones(x.shape[0]))
+    return K
+
+
+def reduced_newton(rm: ReducedModel, params: Params, q0: jax.Array,
+                   opts: fsolver.NewtonOptions = fsolver.NewtonOptions()) -> fsolver.EquilibriumResult:
+    """Equilibrium of the reduced model (traceable): the full model's Newton loop (load
+    stepping, line search) with dense r x r steps. Not differentiated implicitly."""
+    direction = lambda q, p, r: -jnp.linalg.solve(reduced_tangent(rm, q, p), r)
+    return fsolver.newton_loop(lambda q, p: reduced_energy(rm, q, p), lambda q, p: reduced_residual(rm, q, p),
+                               direction, params, q0, opts)
+
+
+@jax.jit
+def reduced_equilibrium(rm: ReducedModel, params: Params, q0: jax.Array | None = None) -> fsolver.EquilibriumResult:
+    """Reduced equilibrium from q0 (default rest); result.u is q (r,)."""
+    q0 = jnp.zeros(rm.V.shape[1]) if q0 is None else q0
+    return reduced_newton(rm, params, q0)
+
+
+# ---------------------------------------------------------------- training
+
+
+def ecsw_select(G: np.ndarray, tol: float, max_pieces: int | None = None):
+    """Greedy non-negative least squares (ECSW): the fewest columns of G (rows, n) and weights
+    xi >= 0 with ||G[:, sel] xi - b|| <= tol ||b||, b = G 1 (every piece at weight 1 is exact).
+    Returns (sel (k,), xi (k,), relative error)."""
+    b = G.sum(axis=1)
+    nb = np.linalg.norm(b)
+    sel, xi, res = np.zeros(0, int), np.zeros(0), b.copy()
+    cap = max_pieces or G.shape[1]
+    for _ in range(2 * G.shape[1]):
+        if np.linalg.norm(res) <= tol * nb or len(sel) >= cap:
+            break
+        score = G.T @ res
+        score[sel] = -np.inf
+        j = int(np.argmax(score))
+        if score[j] <= 0:
+            break
+        cand = np.append(sel, j)
+        w, _ = nnls(G[:, cand], b, maxiter=50 * len(cand))
+        keep = w > 0
+        sel, xi = cand[keep], w[keep]
+        res = b - G[:, sel] @ xi
+    return sel, xi, float(np.linalg.norm(res) / nb)
+
+
+def sample_actuation(spec: inv.InverseSpec, n: int, fraction: float = 1.0, seed: int = 0) -> np.ndarray:
+    """(n, n_act) actuation values uniform in the spec's box with every bound scaled by
+    `fraction` about zero load (a box that excludes zero keeps its side)."""
+    rng = np.random.default_rng(seed)
+    lo, hi = fraction * np.asarray(spec.lower), fraction * np.asarray(spec.upper)
+    return lo + (hi - lo) * rng.random((n, spec.n))
+
+
+def _snapshots(model: Model, spec: inv.InverseSpec, params: Params, samples: np.ndarray, progress: bool):
+    """Full-order equilibria (k, n_free) and sensitivities du/dlam (k, n_free, n_act) at the
+    samples (each warm-started from the nearest solved one)."""
+    from tqdm import tqdm
+    U, X, solved = [], [], []
+    response = jax.jit(lambda p, u: inv.effector_response(model, spec, p, u)[2])
+    for lam in tqdm(samples, desc="reduced model: snapshots", unit="solve", disable=not progress, file=sys.stderr):
+        p = inv.with_actuation(model, spec, params, jnp.asarray(lam))
+        u0 = U[int(np.argmin([np.linalg.norm(lam - s) for s in solved]))] if solved else None
+        res = fsolver.equilibrium(model, p, u0=u0)
+        if not bool(res.converged) and u0 is not None:
+            res = fsolver.equilibrium(model, p)
+        if not bool(res.converged):
+            continue  # outside what the full model solves: not a shape to learn
+        U.append(np.asarray(res.u))
+        X.append(np.asarray(response(p, res.u)))
+        solved.append(lam)
+    if len(U) < 2:
+        raise RuntimeError(f"reduced model: only {len(U)} of {len(samples)} training samples converged")
+    return np.array(U), np.array(X), np.array(solved)
+
+
+def _point_forces(model: Model, params: Params, B: np.ndarray, Q: np.ndarray) -> np.ndarray:
+    """Reduced internal-force contributions (k, r, n_el n_q) of every quadrature point at the
+    reduced states Q (k, r) -- the columns ECSW weights."""
+    Bg = jnp.asarray(gauss_point_operators(model, B))
+    wq = model.qweights.reshape(-1)
+    r = B.shape[1]
+
+    @jax.jit
+    def one(q):
+        F = jnp.eye(3) + (Bg.reshape(-1, r) @ q).reshape(-1, 3, 3)
+        P = jax.vmap(first_piola, in_axes=(None, 0, None, None))(model.static.material, F, params.E, params.nu)
+        return params.scale * jnp.einsum("gijr,gij->rg", Bg, wq[:, None, None] * P)
+
+    return np.array([one(jnp.asarray(q)) for q in Q])
+
+
+def _stack_scaled(g):
+    """(k, r, n) -> (k r, n) with each state's rows scaled to unit total (equal weight per state)."""
+    tot = np.linalg.norm(g.sum(axis=2), axis=1)
+    ok = tot > 0
+    return (g[ok] / tot[ok, None, None]).reshape(-1, g.shape[2])
+
+
+def build_reduced(model: Model, spec: inv.InverseSpec, params: Params, n_samples: int = 48,
+                  fraction: float = 1.0, pod_tol: float = 1e-4, ecsw_tol: float = 1e-3, seed: int = 0,
+                  samples: np.ndarray | None = None, progress: bool = True) -> ReducedModel:
+    """Train a reduced model for the inverse problem `spec` at the material of `params`.
+
+    samples: (k, n_act) actuation values to train on (default: `sample_actuation` of
+    n_samples at `fraction` of the box, plus rest); pod_tol: relative projection error of the
+    snapshots (states and unit-normalised sensitivities) the basis must reach [-]; ecsw_tol:
+    relative error of the fitted reduced internal forces on the training states [-].
+    """
+    if samples is None:
+        samples = sample_actuation(spec, n_samples, fraction, seed)
+    samples = np.asarray(samples, float)
+    if samples.ndim != 2 or samples.shape[1] != spec.n:
+        raise ValueError(f"samples must have shape (k, {spec.n}) for actuators {spec.actuators}, got {samples.shape}")
+    U, X, solved = _snapshots(model, spec, params, samples, progress)
+    cols = np.concatenate([U, X.transpose(0, 2, 1).reshape(-1, U.shape[1])])
+    norms = np.linalg.norm(cols, axis=1)
+    cols = cols[norms > 0] / norms[norms > 0, None]
+    _, sv, Vt = np.linalg.svd(cols, full_matrices=False)
+    tail = np.sqrt(np.maximum(1.0 - np.cumsum(sv ** 2) / np.sum(sv ** 2), 0.0))
+    r = int(np.argmax(tail <= pod_tol)) + 1 if np.any(tail <= pod_tol) else len(sv)
+    V = Vt[:r].T
+    # ECSW on the projected states (what the reduced model will see), rest excluded
+    points, point_w, ecsw_err = ecsw_select(_stack_scaled(_point_forces(model, params, _full_basis(model, V), U @ V)),
+                                            ecsw_tol)
+    static = ReducedStatic(n_modes=r, n_points=len(points), pod_error=float(tail[r - 1]),
+                           ecsw_error=ecsw_err, n_snapshots=len(U),
+                           info=dict(samples=len(samples), converged=len(U), singular_values=sv[:r + 5].tolist()))
+    return assemble_reduced(model, V, points, point_w, static)
+
+
+# ---------------------------------------------------------------- the estimator on the reduced model
+
+
+def effector_displacements(rm: ReducedModel, q: jax.Array, name: str) -> jax.Array:
+    """(k, n_en, 3) [m] displacements of the elements holding point set `name` at q (no full
+    state assembled)."""
+    return jnp.einsum("kair,r->kai", rm.eff_V[name], q)
+
+
+def reduced_readout(rm: ReducedModel, spec: inv.InverseSpec, q: jax.Array) -> jax.Array:
+    """The effector readout (m,) of the reduced state q."""
+    return inv.readout_local(rm.full, spec, effector_displacements(rm, q, spec.effector))
+
+
+def reduced_response(rm: ReducedModel, spec: inv.InverseSpec, params: Params, q: jax.Array):
+    """(readout (m,), W (m, n_act), dq/dlam (r, n_act), K_r (r, r)) at a reduced equilibrium q.
+    The actuators enter only the non-body terms, so dr/dlam differentiates those alone."""
+    lam0 = inv.actuation_of(rm.full, spec, params)
+    dr = jax.jacfwd(lambda l: jax.grad(_rest_energy, argnums=1)(
+        rm, q, inv.with_actuation(rm.full, spec, params, l)))(lam0)
+    K = reduced_tangent(rm, q, params)
+    Xq = -jnp.linalg.solve(K, dr)
+    J = jax.jacfwd(lambda z: reduced_readout(rm, spec, z))(q)  # (m, r): r is small
+    return reduced_readout(rm, spec, q), J @ Xq, Xq, K
+
+
+@partial(jax.jit, static_argnums=(1,))
+def estimate_reduced_jit(rm: ReducedModel, spec: inv.InverseSpec, params: Params, target, known_values, u0,
+                         lam0) -> inv.EstimateResult:
+    """One frame on the reduced model (jitted; see `inv.estimate`, which dispatches here): the
+    same Gauss-Newton QP iterations. u0 and the result's u are full (n_free,) states."""
+    model = rm.full
+    opts = spec.newton
+
+    def equilibrate(lam, q, _):
+        # dense Newton steps from the prediction (an r x r tangent is cheap to refresh);
+        # the globalised Newton loop if they stall, then from rest
+        p = inv.with_actuation(model, spec, params, lam)
+        tol = opts.rtol * jnp.linalg.norm(reduced_residual(rm, jnp.zeros_like(q), p))
+        q, rn = inv.local_steps(lambda z: reduced_residual(rm, z, p),
+                                lambda z, r: jnp.linalg.solve(reduced_tangent(rm, z, p), r), q, tol)
+        res = jax.lax.cond(rn <= tol, lambda: fsolver.EquilibriumResult(q, 0, rn, True, 1.0),
+                           lambda: reduced_newton(rm, p, q, opts))
+        res = jax.lax.cond(res.converged, lambda: res, lambda: reduced_newton(rm, p, jnp.zeros_like(q), opts))
+        return res.u, res.converged
+
+    def response(lam, q):
+        d, W, Xq, K = reduced_response(rm, spec, inv.with_actuation(model, spec, params, lam), q)
+        return d, W, Xq, K
+
+    q0 = rm.V.T @ u0
+    rest = reduced_readout(rm, spec, jnp.zeros_like(q0))
+    K0 = jnp.zeros((q0.shape[0],) * 2, q0.dtype)  # the tangent slot (refreshed per step here)
+    q, lam, k, status, e = inv.gauss_newton(spec, target, known_values, q0, lam0, K0, rest, equilibrate, response)
+    markers = embedded_positions(model, "markers", effector_displacements(rm, q, "markers"))
+    return inv.EstimateResult(lam, rm.V @ q, markers, e, k, status)

@@ -1,0 +1,108 @@
+"""The reduced-order model: exact projection of the full model's energy terms, its tangent
+against central differences, ECSW's fit, equilibria and estimates at actuation it was not
+trained on against the full model."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import fem_jax as fj
+from fem_jax import devices as dv
+from fem_jax import inverse as inv
+from fem_jax import linsolve
+from fem_jax import reduced as rd
+
+
+@pytest.fixture(scope="module")
+def finger_rom(small_finger):
+    p = fj.make_params(small_finger, E=1.37e6, nu=0.45)
+    spec = dv.finger_spec(small_finger, p, pad="x20mm", qp="jax")
+    rm = rd.build_reduced(small_finger, spec, p, n_samples=12, pod_tol=1e-5, ecsw_tol=1e-4, progress=False)
+    return small_finger, p, spec, rm
+
+
+def _all_points(model, rm):
+    """The same basis with every quadrature point at weight 1: no hyper-reduction."""
+    n = model.cells.shape[0] * model.qweights.shape[1]
+    return rd.assemble_reduced(model, np.asarray(rm.V), np.arange(n), np.ones(n), rm.static)
+
+
+def test_unreduced_projection_equals_full_model(finger_rom):
+    model, p, _, rm = finger_rom
+    full_rm = _all_points(model, rm)
+    q = jnp.asarray(np.random.default_rng(0).normal(size=rm.V.shape[1])) * 2e-3
+    pp = p._replace(pressure=jnp.asarray(9e3), forces=jnp.array([2.0]), gravity=jnp.array([0.0, 0.0, -9.81]))
+    u = rm.V @ q
+    r_full = rm.V.T @ fj.residual(model, u, pp)
+    assert float(jnp.linalg.norm(rd.reduced_residual(full_rm, q, pp) - r_full)) < 1e-10 * float(jnp.linalg.norm(r_full))
+    K = linsolve.csc_matrix(model.static, np.asarray(fj.tangent_values(model, u, pp)))
+    K_full = np.asarray(rm.V).T @ (K @ np.asarray(rm.V))
+    K_red = np.asarray(rd.reduced_tangent(full_rm, q, pp))
+    assert np.abs(K_red - K_full).max() < 1e-10 * np.abs(K_full).max()
+    # energies differ by a constant only (the full model's chamber term is relative to v0)
+    e = lambda q: float(rd.reduced_energy(full_rm, q, pp) - fj.energy(model, rm.V @ q, pp))
+    assert abs(e(q) - e(0.5 * q)) < 1e-10 * abs(float(fj.energy(model, u, pp)))
+
+
+def test_reduced_tangent_matches_central_differences(finger_rom):
+    _, p, _, rm = finger_rom
+    pp = p._replace(pressure=jnp.asarray(9e3), forces=jnp.array([2.0]))
+    q = jnp.asarray(np.random.default_rng(1).normal(size=rm.V.shape[1])) * 2e-3
+    v = jnp.asarray(np.random.default_rng(2).normal(size=q.shape[0]))
+    h = 1e-6 * float(jnp.linalg.norm(q)) / float(jnp.linalg.norm(v))
+    fd = (rd.reduced_residual(rm, q + h * v, pp) - rd.reduced_residual(rm, q - h * v, pp)) / (2 * h)
+    Kv = rd.reduced_tangent(rm, q, pp) @ v
+    assert float(jnp.linalg.norm(fd - Kv)) < 1e-6 * float(jnp.linalg.norm(Kv))
+    # and the residual is the energy's gradient
+    g = jax.grad(rd.reduced_energy, argnums=1)(rm, q, pp)
+    assert float(jnp.linalg.norm(g - rd.reduced_residual(rm, q, pp))) < 1e-10 * float(jnp.linalg.norm(g))
+
+
+def test_ecsw_meets_its_tolerance_with_fewer_pieces():
+    rng = np.random.default_rng(4)
+    # low-rank "force" columns: a handful of pieces reproduce their sum
+    G = np.abs(rng.normal(size=(40, 5))) @ np.abs(rng.normal(size=(5, 200)))
+    sel, xi, err = rd.ecsw_select(G, 1e-6)
+    assert err <= 1e-6 and np.all(xi > 0) and len(sel) < 200
+    assert np.linalg.norm(G[:, sel] @ xi - G.sum(1)) <= 1e-6 * np.linalg.norm(G.sum(1))
+
+
+def test_reduced_equilibrium_matches_full_model_off_training(finger_rom):
+    model, p, spec, rm = finger_rom
+    assert rm.static.n_points < model.cells.shape[0] * model.qweights.shape[1]  # hyper-reduced
+    for lam in rd.sample_actuation(spec, 3, seed=11):  # not the training samples (seed 0)
+        pp = inv.with_actuation(model, spec, p, jnp.asarray(lam))
+        full = fj.equilibrium(model, pp)
+        red = rd.reduced_equilibrium(rm, pp)
+        assert bool(full.converged) and bool(red.converged)
+        U_full = fj.full_displacement(model, full.u)
+        U_red = fj.full_displacement(model, rm.V @ red.u)
+        tip = lambda U: np.asarray(fj.effector_positions(model, U, "markers"))[-1]
+        disp = np.linalg.norm(tip(U_full) - tip(jnp.zeros_like(U_full)))
+        assert np.linalg.norm(tip(U_red) - tip(U_full)) < 1e-2 * disp
+
+
+def test_reduced_estimate_round_trip(finger_rom):
+    model, p, spec, rm = finger_rom
+    truth = p._replace(pressure=jnp.asarray(12e3), forces=jnp.array([3.0]))
+    res, U = fj.solve_full(model, truth)
+    assert bool(res.converged)
+    est = inv.estimate(rm, spec, p, inv.readout(model, spec, U), [12e3])
+    assert int(est.status) == inv.CONVERGED
+    assert float(est.lam[0]) == 12e3
+    assert abs(float(est.lam[1]) - 3.0) < 1e-2 * 3.0  # the reduced model's own error, not the solver's
+    length = float(np.ptp(np.asarray(model.nodes)[:, 0]))
+    err = np.linalg.norm(np.asarray(est.markers - fj.effector_positions(model, U, "markers")), axis=1)
+    assert err.max() < 1e-3 * length
+    assert est.u.shape == (model.static.n_free,)
+    # warm start from the previous frame, and bad input keeps its clear errors
+    again = inv.estimate(rm, spec, p, inv.readout(model, spec, U), [12e3], previous=est)
+    assert int(again.status) == inv.CONVERGED and int(again.iterations) <= int(est.iterations)
+    with pytest.raises(ValueError, match="targets must have shape"):
+        inv.estimate(rm, spec, p, np.zeros(3), [12e3])
+
+
+def test_training_samples_of_the_wrong_shape_are_refused(finger_rom):
+    model, p, spec, _ = finger_rom
+    with pytest.raises(ValueError, match=r"samples must have shape \(k, 2\)"):
+        rd.build_reduced(model, spec, p, samples=np.zeros((4, 3)), progress=False)
