@@ -431,7 +431,9 @@ def estimate(model: Model, spec: InverseSpec, params: Params, target, known_valu
     else:
         u0, lam0 = previous.u, previous.lam
     run = estimate_reduced_jit if isinstance(model, ReducedModel) else estimate_jit
-    return run(model, spec, params, jnp.asarray(target, dtype), jnp.asarray(known_values, dtype).reshape(-1), u0, lam0)
+    # host arrays go to jit as they are (a jnp conversion first would be one more dispatch)
+    as_array = lambda x: jnp.asarray(x, dtype) if isinstance(x, jax.Array) else np.asarray(x, dtype)
+    return run(model, spec, params, as_array(target), as_array(known_values).reshape(-1), u0, lam0)
 
 
 def estimate_sequence(model, spec, params, targets, known_values, progress: bool = True) -> list[EstimateResult]:

@@ -362,10 +362,12 @@ def estimate_reduced_jit(rm: ReducedModel, spec: inv.InverseSpec, params: Params
     opts = spec.newton
 
     def equilibrate(lam, q, _):
-        # dense Newton steps from the prediction (an r x r tangent is cheap to refresh);
-        # the globalised Newton loop if they stall, then from rest
+        # dense Newton steps from the prediction (an r x r tangent is cheap to refresh; chord
+        # steps on the last one stall on the strip -- measured slower); the globalised Newton
+        # loop if they stall, then from rest
         p = inv.with_actuation(model, spec, params, lam)
-        tol = opts.rtol * jnp.linalg.norm(reduced_residual(rm, jnp.zeros_like(q), p))
+        # ||f_ext||: the body's forces vanish at q = 0, the other terms' gradient is cheap
+        tol = opts.rtol * jnp.linalg.norm(jax.grad(_rest_energy, argnums=1)(rm, jnp.zeros_like(q), p))
         q, rn = inv.local_steps(lambda z: reduced_residual(rm, z, p),
                                 lambda z, r: jnp.linalg.solve(reduced_tangent(rm, z, p), r), q, tol)
         res = jax.lax.cond(rn <= tol, lambda: fsolver.EquilibriumResult(q, 0, rn, True, 1.0),

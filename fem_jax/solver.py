@@ -252,7 +252,9 @@ def canonical_params(params: Params) -> Params:
     """Params with every leaf a float array of the default float dtype: a Python float
     (weakly typed) and an array of the same value must not compile a jitted entry twice."""
     dtype = jnp.result_type(float)
-    return jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype=dtype), params)
+    same = lambda x: isinstance(x, jax.Array) and x.dtype == dtype and not x.weak_type
+    # leaves already canonical are kept: a conversion is a dispatch (~20 us), per estimator frame
+    return jax.tree_util.tree_map(lambda x: x if same(x) else jnp.asarray(x, dtype=dtype), params)
 
 
 def solve_full(model: Model, params: Params, **kw):
