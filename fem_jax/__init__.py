@@ -5,6 +5,6 @@ from .mesh import Mesh, MeshError, box_mesh, boundary_faces, check_mesh, embed_p
 from .model import (Model, Pad, Params, build_model, chamber_volume, constraint_length_error, effector_angles,
                     effector_positions, energy, external_forces, full_displacement, internal_forces, make_params, residual,
                     tangent_values, total_length_error)
-from . import inverse, solver
+from . import inverse, reduced, solver
 from .solver import EquilibriumResult, NewtonOptions, equilibrium, scale_loads, solve_full
 from .vtu import element_stress, von_mises, write_vtu
