@@ -300,8 +300,9 @@ def build_reduced(model: Model, spec: inv.InverseSpec, params: Params, n_samples
                   samples: np.ndarray | None = None, progress: bool = True) -> ReducedModel:
     """Train a reduced model for the inverse problem `spec` at the material of `params`.
 
-    samples: (k, n_act) actuation values to train on (default: `sample_actuation` of
-    n_samples at `fraction` of the box, plus rest); pod_tol: relative projection error of the
+    samples: (k, n_act) actuation values to train on, e.g. a recording's (default:
+    `sample_actuation` of n_samples at `fraction` of the box); samples whose full-order
+    equilibrium does not converge are skipped; pod_tol: relative projection error of the
     snapshots (states and unit-normalised sensitivities) the basis must reach [-]; ecsw_tol:
     relative error of the fitted reduced internal forces on the training states [-].
     """
@@ -310,7 +311,7 @@ def build_reduced(model: Model, spec: inv.InverseSpec, params: Params, n_samples
     samples = np.asarray(samples, float)
     if samples.ndim != 2 or samples.shape[1] != spec.n:
         raise ValueError(f"samples must have shape (k, {spec.n}) for actuators {spec.actuators}, got {samples.shape}")
-    U, X, solved = _snapshots(model, spec, params, samples, progress)
+    U, X, _ = _snapshots(model, spec, params, samples, progress)
     cols = np.concatenate([U, X.transpose(0, 2, 1).reshape(-1, U.shape[1])])
     norms = np.linalg.norm(cols, axis=1)
     cols = cols[norms > 0] / norms[norms > 0, None]
