@@ -144,9 +144,11 @@ def bench_finger(frames, qp, reduced_qp=None):
     row["profile"] = _profile(model, spec, truth(frames // 2), results[frames // 2].u)
     rows = [row]
     if reduced_qp:
-        force_err = lambda res: dict(force_error_pct=round(100 * float(np.mean(np.abs(
-            np.array([float(r.lam[1]) for r in res]) - force))) / 5.0, 5), force_vs_full_estimate_pct=round(
-            100 * float(np.max(np.abs(np.array([float(r.lam[1]) for r in res]) - f_est))) / 5.0, 5))
+        def force_err(res):
+            f = np.array([float(r.lam[1]) for r in res])
+            return dict(force_error_pct=round(100 * float(np.mean(np.abs(f - force))) / 5.0, 5),
+                        force_vs_full_estimate_pct=round(100 * float(np.max(np.abs(f - f_est))) / 5.0, 5))
+
         rows.append(_reduced_row("finger", model, dataclasses.replace(spec, qp=reduced_qp), p, targets, known, U_true,
                                  results, FINGER_TRAINING, force_err))
     return rows

@@ -159,10 +159,14 @@ def _pad_weights(mesh: Mesh, faces: np.ndarray, pad: Pad, subdiv: int = 12) -> n
     return w / w.sum()
 
 
+def dof_indices(conn: np.ndarray) -> np.ndarray:
+    """Flat dof indices (k, 3 n) (node-major, x y z) of the nodes of connectivity conn (k, n)."""
+    return (3 * conn[:, :, None] + np.arange(3)).reshape(len(conn), -1)
+
+
 def _block_map(conn: np.ndarray, dof_to_free: np.ndarray, keys: np.ndarray, n_free: int) -> np.ndarray:
     """CSC data positions of every (row, col) pair of each block's dofs (nnz where dropped)."""
-    dofs = (3 * conn[:, :, None] + np.arange(3)).reshape(len(conn), -1)
-    fr = dof_to_free[dofs]
+    fr = dof_to_free[dof_indices(conn)]
     rows = np.repeat(fr[:, :, None], fr.shape[1], axis=2)
     cols = np.repeat(fr[:, None, :], fr.shape[1], axis=1)
     ok = (rows >= 0) & (cols >= 0)
@@ -172,8 +176,7 @@ def _block_map(conn: np.ndarray, dof_to_free: np.ndarray, keys: np.ndarray, n_fr
 
 
 def _block_pairs(conn, dof_to_free, n_free):
-    dofs = (3 * conn[:, :, None] + np.arange(3)).reshape(len(conn), -1)
-    fr = dof_to_free[dofs]
+    fr = dof_to_free[dof_indices(conn)]
     r = np.repeat(fr[:, :, None], fr.shape[1], axis=2).ravel()
     c = np.repeat(fr[:, None, :], fr.shape[1], axis=1).ravel()
     ok = (r >= 0) & (c >= 0)

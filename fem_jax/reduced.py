@@ -42,7 +42,7 @@ from scipy.optimize import nnls
 from . import inverse as inv
 from . import solver as fsolver
 from .materials import energy_density, first_piola, material_tangent
-from .model import Model, Params, _bar_energy, chamber_volume, embedded_positions, full_displacement
+from .model import Model, Params, _bar_energy, chamber_volume, dof_indices, embedded_positions, full_displacement
 
 
 @dataclass(frozen=True, eq=False)
@@ -78,11 +78,6 @@ class ReducedModel:
     static: ReducedStatic = field(metadata=dict(static=True))
 
 
-def _dof_rows(conn: np.ndarray) -> np.ndarray:
-    """Flat dof indices (k, 3 n) of connectivity conn (k, n)."""
-    return (3 * conn[:, :, None] + np.arange(3)).reshape(len(conn), -1)
-
-
 def _full_basis(model: Model, V: np.ndarray) -> np.ndarray:
     """(3 n_nodes, r): V on the free dofs, zero on the held ones."""
     B = np.zeros((3 * model.nodes.shape[0], V.shape[1]))
@@ -95,7 +90,7 @@ def gauss_point_operators(model: Model, B: np.ndarray) -> np.ndarray:
     basis B (3 n_nodes, r): dF_ij/dq = sum_a B[(a, i), :] dN_a/dX_j -- constant, so that
     F = I + B_g q needs no element gathers."""
     cells = np.asarray(model.cells)
-    el_V = B[_dof_rows(cells)].reshape(len(cells), -1, 3, B.shape[1])  # (n_el, n_en, 3, r)
+    el_V = B[dof_indices(cells)].reshape(len(cells), -1, 3, B.shape[1])  # (n_el, n_en, 3, r)
     return np.einsum("eair,eqaj->eqijr", el_V, np.asarray(model.dNdX)).reshape(-1, 3, 3, B.shape[1])
 
 
@@ -132,9 +127,9 @@ def assemble_reduced(model: Model, V, points, point_w, static: ReducedStatic) ->
         full=model, V=jnp.asarray(V), gp_B=jnp.asarray(gp_B), gp_w=jnp.asarray(gp_w),
         vol_1=jnp.asarray(vol_1), vol_2=jnp.asarray(vol_2), vol_3=jnp.asarray(vol_3),
         bar_x0=jnp.asarray(nodes[bars] if len(bars) else np.zeros((0, 2, 3))),
-        bar_V=jnp.asarray(B[_dof_rows(bars)] if len(bars) else np.zeros((0, 6, r))),
+        bar_V=jnp.asarray(B[dof_indices(bars)] if len(bars) else np.zeros((0, 6, r))),
         pad_r=jnp.asarray(pad_load @ B), grav_r=jnp.asarray(grav @ B),
-        eff_V={name: jnp.asarray(B[_dof_rows(cells[np.asarray(e)])].reshape(len(e), -1, 3, r))
+        eff_V={name: jnp.asarray(B[dof_indices(cells[np.asarray(e)])].reshape(len(e), -1, 3, r))
                for name, (e, _, _) in model.effectors.items()}, static=static)
 
 
@@ -145,10 +140,10 @@ def _local(Vloc, q, shape):
     return jnp.einsum("kir,r->ki", Vloc, q).reshape((Vloc.shape[0],) + shape)
 
 
-def _gp_F(rm: ReducedModel, q):
-    """Deformation gradients (g, 3, 3) at the kept quadrature points."""
-    g, r = rm.gp_B.shape[0], q.shape[0]
-    return jnp.eye(3) + (rm.gp_B.reshape(-1, r) @ q).reshape(g, 3, 3)  # 2-D product: XLA's batched one is slow
+def _gp_F(gp_B, q):
+    """Deformation gradients (g, 3, 3) F = I + B_g q at quadrature points with operators gp_B."""
+    g, r = gp_B.shape[0], q.shape[0]
+    return jnp.eye(3) + (gp_B.reshape(-1, r) @ q).reshape(g, 3, 3)  # 2-D product: XLA's batched one is slow
 
 
 def _rest_energy(rm: ReducedModel, q: jax.Array, params: Params) -> jax.Array:
@@ -165,21 +160,21 @@ def _rest_energy(rm: ReducedModel, q: jax.Array, params: Params) -> jax.Array:
 def reduced_energy(rm: ReducedModel, q: jax.Array, params: Params) -> jax.Array:
     """Pi_r(q) [J] of the reduced coordinates q (r,)."""
     psi = jax.vmap(energy_density, in_axes=(None, 0, None, None))(
-        rm.full.static.material, _gp_F(rm, q), params.E, params.nu)
+        rm.full.static.material, _gp_F(rm.gp_B, q), params.E, params.nu)
     return params.scale * jnp.dot(rm.gp_w, psi) + _rest_energy(rm, q, params)
 
 
 def reduced_residual(rm: ReducedModel, q: jax.Array, params: Params) -> jax.Array:
     """dPi_r/dq (r,): s sum_g w_g B_g^T P(F_g) (closed-form stress) plus the other terms'
     gradient."""
-    P = jax.vmap(first_piola, in_axes=(None, 0, None, None))(rm.full.static.material, _gp_F(rm, q), params.E, params.nu)
+    P = jax.vmap(first_piola, in_axes=(None, 0, None, None))(rm.full.static.material, _gp_F(rm.gp_B, q), params.E, params.nu)
     body = rm.gp_B.reshape(-1, q.shape[0]).T @ (rm.gp_w[:, None, None] * P).reshape(-1)
     return params.scale * body + jax.grad(_rest_energy, argnums=1)(rm, q, params)
 
 
-def _project(Vloc, H, w):
-    """sum_k w_k Vloc_k^T H_k Vloc_k (r, r) of local Hessians H (k, n, n)."""
-    return jnp.einsum("k,kir,kij,kjs->rs", w, Vloc, H, Vloc)
+def _project(Vloc, H):
+    """sum_k Vloc_k^T H_k Vloc_k (r, r) of local Hessians H (k, n, n)."""
+    return jnp.einsum("kir,kij,kjs->rs", Vloc, H, Vloc)
 
 
 def reduced_tangent(rm: ReducedModel, q: jax.Array, params: Params) -> jax.Array:
@@ -187,7 +182,7 @@ def reduced_tangent(rm: ReducedModel, q: jax.Array, params: Params) -> jax.Array
     (9 x 9, `materials.material_tangent`) -- one matrix product over all
     kept quadrature points -- plus the exact chamber-volume and segment Hessians."""
     r = q.shape[0]
-    C = material_tangent(rm.full.static.material, _gp_F(rm, q), params.E, params.nu).reshape(-1, 9, 9)
+    C = material_tangent(rm.full.static.material, _gp_F(rm.gp_B, q), params.E, params.nu).reshape(-1, 9, 9)
     B = rm.gp_B.reshape(-1, 9, r)
     CB = sum(C[:, :, j, None] * B[:, None, j, :] for j in range(9)).reshape(-1, r)  # unrolled: 2x XLA's batched dot
     K = params.scale * ((rm.gp_w[:, None, None] * B).reshape(-1, r).T @ CB)
@@ -195,7 +190,7 @@ def reduced_tangent(rm: ReducedModel, q: jax.Array, params: Params) -> jax.Array
     if rm.bar_x0.shape[0]:
         x = (rm.bar_x0 + _local(rm.bar_V, q, (2, 3))).reshape(-1, 6)
         Hb = jax.vmap(jax.hessian(lambda xb, l0: _bar_energy(xb.reshape(2, 3), l0, rm.full.bar_EA)))(x, rm.full.bar_l0)
-        K = K + _project(rm.bar_V, Hb, jnp.ones(x.shape[0]))
+        K = K + _project(rm.bar_V, Hb)
     return K
 
 
@@ -269,7 +264,7 @@ def _snapshots(model: Model, spec: inv.InverseSpec, params: Params, samples: np.
         solved.append(lam)
     if len(U) < 2:
         raise RuntimeError(f"reduced model: only {len(U)} of {len(samples)} training samples converged")
-    return np.array(U), np.array(X), np.array(solved)
+    return np.array(U), np.array(X)
 
 
 def _point_forces(model: Model, params: Params, B: np.ndarray, Q: np.ndarray) -> np.ndarray:
@@ -277,12 +272,10 @@ def _point_forces(model: Model, params: Params, B: np.ndarray, Q: np.ndarray) ->
     reduced states Q (k, r) -- the columns ECSW weights."""
     Bg = jnp.asarray(gauss_point_operators(model, B))
     wq = model.qweights.reshape(-1)
-    r = B.shape[1]
 
     @jax.jit
     def one(q):
-        F = jnp.eye(3) + (Bg.reshape(-1, r) @ q).reshape(-1, 3, 3)
-        P = jax.vmap(first_piola, in_axes=(None, 0, None, None))(model.static.material, F, params.E, params.nu)
+        P = jax.vmap(first_piola, in_axes=(None, 0, None, None))(model.static.material, _gp_F(Bg, q), params.E, params.nu)
         return params.scale * jnp.einsum("gijr,gij->rg", Bg, wq[:, None, None] * P)
 
     return np.array([one(jnp.asarray(q)) for q in Q])
@@ -311,7 +304,7 @@ def build_reduced(model: Model, spec: inv.InverseSpec, params: Params, n_samples
     samples = np.asarray(samples, float)
     if samples.ndim != 2 or samples.shape[1] != spec.n:
         raise ValueError(f"samples must have shape (k, {spec.n}) for actuators {spec.actuators}, got {samples.shape}")
-    U, X, _ = _snapshots(model, spec, params, samples, progress)
+    U, X = _snapshots(model, spec, params, samples, progress)
     cols = np.concatenate([U, X.transpose(0, 2, 1).reshape(-1, U.shape[1])])
     norms = np.linalg.norm(cols, axis=1)
     cols = cols[norms > 0] / norms[norms > 0, None]
@@ -377,12 +370,11 @@ def estimate_reduced_jit(rm: ReducedModel, spec: inv.InverseSpec, params: Params
         return res.u, res.converged
 
     def response(lam, q):
-        d, W, Xq, K = reduced_response(rm, spec, inv.with_actuation(model, spec, params, lam), q)
-        return d, W, Xq, K
+        d, W, Xq, _ = reduced_response(rm, spec, inv.with_actuation(model, spec, params, lam), q)
+        return d, W, Xq, ()  # nothing to carry: equilibrate refreshes its own tangents
 
     q0 = rm.V.T @ u0
     rest = reduced_readout(rm, spec, jnp.zeros_like(q0))
-    K0 = jnp.zeros((q0.shape[0],) * 2, q0.dtype)  # the tangent slot (refreshed per step here)
-    q, lam, k, status, e = inv.gauss_newton(spec, target, known_values, q0, lam0, K0, rest, equilibrate, response)
+    q, lam, k, status, e = inv.gauss_newton(spec, target, known_values, q0, lam0, (), rest, equilibrate, response)
     markers = embedded_positions(model, "markers", effector_displacements(rm, q, "markers"))
     return inv.EstimateResult(lam, rm.V @ q, markers, e, k, status)
