@@ -70,8 +70,10 @@ class FingerGeometry:
     pad_positions: tuple = (0.020, 0.0425, 0.065, 0.080)
 
 
-# default meshes [m] (largest cell per axis): measured discretisation errors in README
-STRIP_MAX_CELL = (0.004, 0.010, 0.001)
+# default meshes [m] (largest cell per axis; the strip's grid graded from STRIP_MIN_CELL at the
+# clamp): measured discretisation errors in README and meshes/README.md
+STRIP_MAX_CELL = (0.006, 0.010, 0.002)
+STRIP_MIN_CELL = 0.001
 FINGER_MAX_CELL = (0.010, 0.009, 0.0105)
 
 STRIP_MATERIAL = dict(E=30e6, nu=0.45, density=1200.0)   # TPU 95A, anchors.md range 24-247 MPa
@@ -133,14 +135,16 @@ def _chamber_faces(mesh: Mesh, lines, solid) -> np.ndarray:
 
 
 def strip_mesh(max_cell=STRIP_MAX_CELL, element="TET10", g: StripGeometry = StripGeometry(),
-               stl: Path | None = None) -> Mesh:
+               stl: Path | None = None, min_cell: float | None = STRIP_MIN_CELL) -> Mesh:
     """Mesh the strip STL (written if absent) with named sets: clamped (x = 0), sensor points on
     the mid-plane (orientation effectors), markers on the narrow side y = 0 (first 8 over the
-    sensor, last at the tip)."""
+    sensor, last at the tip). min_cell [m]: cells along x grow from this size at the clamp, where
+    the clamped edge's stress singularity sits (None: uniform)."""
     stl = Path(stl or MESH_DIR / "strip.stl")
     if not stl.exists():
         write_strip_stl(g, stl)
-    mesh, _, _ = mesh_from_stl(stl, max_cell, element, name="strip")
+    mesh, _, _ = mesh_from_stl(stl, max_cell, element, name="strip", min_cell=min_cell,
+                               grade_at=((0.0,), (), ()))
     xs = g.sensor_length * np.arange(1, g.n_sensor_points + 1) / g.n_sensor_points
     sensor = np.stack([xs, np.full_like(xs, g.width / 2), np.full_like(xs, g.thickness / 2)], 1)
     n_cov = g.n_sensor_points
@@ -189,8 +193,9 @@ def finger_pads(g: FingerGeometry = FingerGeometry()) -> tuple:
 
 
 def strip_model(material="neo_hookean", max_cell=STRIP_MAX_CELL, element="TET10",
-                g: StripGeometry = StripGeometry()) -> Model:
-    return build_model(strip_mesh(max_cell, element, g), material, pads=strip_pads(g))
+                g: StripGeometry = StripGeometry(), min_cell: float | None = STRIP_MIN_CELL) -> Model:
+    """min_cell [m]: grading at the clamp (see strip_mesh; None: uniform)."""
+    return build_model(strip_mesh(max_cell, element, g, min_cell=min_cell), material, pads=strip_pads(g))
 
 
 def finger_model(material="neo_hookean", max_cell=FINGER_MAX_CELL, element="TET10",

@@ -41,7 +41,7 @@ def lame(E, nu):
     return mu, lam
 
 
-def _inv3(X):
+def inv3(X):
     """Closed-form 3x3 inverse (adjugate / det): much cheaper under nested autodiff than LU."""
     a, b = X[(1, 2, 0), :], X[(2, 0, 1), :]
     cof = jnp.cross(a, b)  # row i: cofactors of row i, i.e. columns of adj(X)^T
@@ -58,7 +58,7 @@ def polar_rotation(F, iterations: int = 7):
     """
     X = F
     for _ in range(iterations):
-        Xinv_T = _inv3(X).T
+        Xinv_T = inv3(X).T
         # Frobenius-norm scaling speeds the early iterations for large stretches
         g = jnp.sqrt(jnp.sqrt(jnp.sum(Xinv_T * Xinv_T) / jnp.sum(X * X)))
         X = 0.5 * (g * X + Xinv_T / g)
@@ -109,7 +109,7 @@ def first_piola(material: str, F, E, nu):
         trS = jnp.sum(R * F)
         return 2.0 * mu * (F - R) + lam * (trS - 3.0) * R
     if material == "neo_hookean":
-        Finv_T = _inv3(F).T
+        Finv_T = inv3(F).T
         return mu * (F - Finv_T) + lam * jnp.log(jnp.linalg.det(F)) * Finv_T
     raise ValueError(f"unknown material {material!r}; choose one of {MATERIALS}")
 
@@ -120,7 +120,7 @@ def material_tangent(material, F, E, nu):
     three times cheaper than autodiff here), forward-mode autodiff of `first_piola` otherwise."""
     if material == "neo_hookean":
         mu, lam = lame(E, nu)
-        H = jax.vmap(lambda X: _inv3(X).T)(F)
+        H = jax.vmap(lambda X: inv3(X).T)(F)
         lnJ = jnp.log(jnp.einsum("gi,gi->g", F[:, 0], jnp.cross(F[:, 1], F[:, 2])))
         a = (mu - lam * lnJ)[:, None, None, None, None]
         return (mu * jnp.eye(9).reshape(1, 3, 3, 3, 3) + a * jnp.einsum("gil,gkj->gijkl", H, H)

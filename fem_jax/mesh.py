@@ -139,31 +139,36 @@ def winding_number(points: np.ndarray, triangles: np.ndarray, chunk: int = 2048)
 
 
 def graded_subdivision(lo: float, hi: float, max_cell: float, min_cell: float | None = None,
-                       growth: float = 2.0) -> np.ndarray:
+                       growth: float = 2.0, at_lo: bool = True, at_hi: bool = True) -> np.ndarray:
     """Interior and end points of [lo, hi] (excluding lo) cut into cells <= max_cell [m].
 
-    Uniform when min_cell is None; otherwise cells start at min_cell at both ends (where the
-    interval meets a feature: a wall, a corner) and grow by `growth` per cell up to max_cell --
-    geometric grading towards the corners, whose stress singularities (the finger chamber's
-    re-entrant edges) slow uniform convergence to order ~1."""
+    Uniform when min_cell is None; otherwise cells start at min_cell at the graded ends (at_lo,
+    at_hi: where the interval meets a feature: a wall, a corner, a clamp) and grow by `growth`
+    per cell up to max_cell -- geometric grading towards the corners, whose stress
+    singularities (the finger chamber's re-entrant edges, the strip's clamped edge) slow
+    uniform convergence to order ~1."""
     L = hi - lo
     n = max(1, int(np.ceil(L / max_cell - 1e-9)))
-    if min_cell is None or 2 * min_cell >= L or min_cell >= L / n:
+    ends = int(at_lo) + int(at_hi)
+    if min_cell is None or ends == 0 or ends * min_cell >= L or min_cell >= L / n:
         return lo + L * np.arange(1, n + 1) / n
     side, h = [], min_cell
-    while h < max_cell and 2 * (sum(side) + h) <= L:
+    while h < max_cell and ends * (sum(side) + h) <= L:
         side.append(h)
         h *= growth
-    middle = L - 2 * sum(side)
+    middle = L - ends * sum(side)
     n_mid = int(np.ceil(middle / max_cell - 1e-9)) if middle > 1e-12 * L else 0
-    sizes = np.array(side + [middle / n_mid] * n_mid + side[::-1]) if n_mid else np.array(side + side[::-1])
+    sizes = (side if at_lo else []) + [middle / n_mid] * n_mid + (side[::-1] if at_hi else [])
+    sizes = np.array(sizes)
     return lo + np.cumsum(sizes * (L / sizes.sum()))
 
 
 def grid_lines_from_surface(surf, max_cell: tuple[float, float, float], min_cell: float | None = None,
-                            growth: float = 2.0) -> list[np.ndarray]:
+                            growth: float = 2.0, grade_at: tuple | None = None) -> list[np.ndarray]:
     """Grid lines per axis: the STL's distinct vertex coordinates, each interval subdivided to
     max_cell [m] (graded from min_cell [m] at its ends when given; see graded_subdivision).
+    grade_at: per axis, the coordinates [m] where cells start at min_cell (None: at every
+    vertex coordinate, i.e. towards every wall).
 
     STL stores float32, so coordinates are snapped to 0.1 um before use (0.12 m would
     otherwise come back as 0.11999999731 m and named points on the faces would fall outside).
@@ -171,9 +176,11 @@ def grid_lines_from_surface(surf, max_cell: tuple[float, float, float], min_cell
     lines = []
     for axis in range(3):
         feats = np.unique(np.round(surf.vertices[:, axis].astype(float), 7))
+        graded = feats if grade_at is None else np.asarray(grade_at[axis], float)
+        is_graded = lambda x: bool(np.any(np.abs(graded - x) < 1e-7))
         pts = [feats[0]]
         for lo, hi in zip(feats[:-1], feats[1:]):
-            pts.extend(graded_subdivision(lo, hi, max_cell[axis], min_cell, growth))
+            pts.extend(graded_subdivision(lo, hi, max_cell[axis], min_cell, growth, is_graded(lo), is_graded(hi)))
         lines.append(np.array(pts))
     return lines
 
@@ -244,12 +251,13 @@ def _swap_corners_12(cells: np.ndarray, element: str) -> np.ndarray:
 
 
 def mesh_from_stl(path, max_cell, element="TET10", name=None, min_cell: float | None = None,
-                  growth: float = 2.0) -> tuple[Mesh, list, np.ndarray]:
-    """Mesh an STL (see module docstring); min_cell/growth grade the grid towards features.
+                  growth: float = 2.0, grade_at: tuple | None = None) -> tuple[Mesh, list, np.ndarray]:
+    """Mesh an STL (see module docstring); min_cell/growth/grade_at grade the grid towards
+    features (see grid_lines_from_surface).
     Returns the Mesh (no named sets yet), the grid lines and the solid-cell occupancy, which
     device builders use to find cavities."""
     surf = load_surface(path)
-    lines = grid_lines_from_surface(surf, max_cell, min_cell, growth)
+    lines = grid_lines_from_surface(surf, max_cell, min_cell, growth, grade_at)
     solid = solid_cells(surf, lines)
     if not solid.any():
         raise MeshError(f"{path}: no grid cell lies inside the surface (check orientation/units)")

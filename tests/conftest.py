@@ -15,7 +15,7 @@ from fem_jax import devices as dv  # noqa: E402
 
 @pytest.fixture(scope="session")
 def strip():
-    return dv.strip_model("neo_hookean", max_cell=(0.010, 0.005, 0.002))  # coarse: test cost
+    return dv.strip_model("neo_hookean", max_cell=(0.010, 0.005, 0.002), min_cell=None)  # coarse, uniform: test cost
 
 
 @pytest.fixture(scope="session")

@@ -126,7 +126,7 @@ def test_strip_round_trip_with_forces_off_the_estimator_pads():
     g = dv.StripGeometry()
     extra = (Pad("t50mm", (0.050, g.width / 2, 0.0), (0.0, 0.0, -1.0), g.pad_radius),
              Pad("t100mm", (0.100, g.width / 2, 0.0), (0.0, 0.0, -1.0), g.pad_radius))
-    model = fj.build_model(dv.strip_mesh(max_cell=(0.010, 0.005, 0.002)), "neo_hookean", pads=dv.strip_pads(g) + extra)
+    model = fj.build_model(dv.strip_mesh(max_cell=(0.010, 0.005, 0.002), min_cell=None), "neo_hookean", pads=dv.strip_pads(g) + extra)
     p = fj.make_params(model, **dv.STRIP_MATERIAL)
     six = tuple(n for n in model.static.pad_names if n.startswith("f"))
     spec = dv.strip_spec(model, p, pads=six)

@@ -18,7 +18,7 @@ def test_strip_stl_mesh_volume_and_sets(tmp_path):
     mesh = dv.strip_mesh(stl=path)
     assert np.isclose(_volume(mesh), g.length * g.width * g.thickness, rtol=1e-9)
     q = fj.check_mesh(mesh)
-    assert q["min_scaled_volume"] > 0.01
+    assert q["min_scaled_volume"] > 0.005  # 1 x 10 x 2 mm cells at the clamp: 0.0088 (degenerate: 0)
     assert np.allclose(mesh.nodes[mesh.node_sets["clamped"], 0], 0.0)
     assert len(mesh.point_sets["markers"]) == 11 and (mesh.point_sets["markers"][:8, 0] <= g.sensor_length + 1e-12).all()
 
@@ -104,3 +104,21 @@ def test_graded_subdivision_refines_towards_both_ends():
     assert np.allclose(h[1:4] / h[:3], 2.0)  # geometric growth away from the features
     uniform = graded_subdivision(0.0, 0.081, 0.010)
     assert np.allclose(np.diff(np.concatenate([[0.0], uniform])), 0.081 / 9)
+
+
+def test_graded_subdivision_one_sided():
+    from fem_jax.mesh import graded_subdivision
+    pts = np.concatenate([[0.0], graded_subdivision(0.0, 0.120, 0.006, 0.001, 2.0, at_lo=True, at_hi=False)])
+    h = np.diff(pts)
+    assert np.isclose(pts[-1], 0.120) and h.max() <= 0.006 + 1e-12
+    assert h[0] < 0.0011 and np.allclose(h[1:3] / h[:2], 2.0)  # fine at the graded end only
+    assert np.allclose(h[3:], h[-1])  # uniform beyond the grading, up to the far end
+
+
+def test_strip_mesh_is_graded_towards_the_clamp():
+    from fem_jax import devices as dv
+    mesh = dv.strip_mesh(max_cell=(0.006, 0.010, 0.002), min_cell=0.001)
+    x = np.unique(np.round(mesh.nodes[:, 0], 9))
+    h = np.diff(x)  # TET10 nodes: two spacings per cell
+    assert h[0] < 0.6e-3 and h[-1] > 2.5e-3
+    assert np.isclose(x[-1], 0.120) and np.unique(np.round(mesh.nodes[:, 2], 9)).size == 3  # one layer

@@ -127,7 +127,7 @@ def build_twin(truth: TwinTruth, stl_dir: Path | None = None) -> Twin:
     law = Yeoh(truth.c2, truth.c3)
     if rig == "strip":
         g = dv.StripGeometry()
-        mesh = dv.strip_mesh(TWIN_MAX_CELL[rig], g=g)
+        mesh = dv.strip_mesh(TWIN_MAX_CELL[rig], g=g, min_cell=TWIN_MIN_CELL[rig])
         pad_x = np.arange(PAD_X0, g.length - truth.pad_radius + 1e-9, PAD_STEP)
         pads = tuple(Pad(f"p{k}", (x, g.width / 2, g.thickness), (0.0, 0.0, 1.0), truth.pad_radius)
                      for k, x in enumerate(pad_x))
