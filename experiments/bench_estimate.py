@@ -150,7 +150,7 @@ def bench_finger(frames, qp, reduced_qp=None):
                         force_vs_full_estimate_pct=round(100 * float(np.max(np.abs(f - f_est))) / 5.0, 5))
 
         rows.append(_reduced_row("finger", model, dataclasses.replace(spec, qp=reduced_qp), p, targets, known, U_true,
-                                 results, FINGER_TRAINING, force_err))
+                                 results, dv.reduced_training("finger", spec), force_err))
     return rows
 
 
@@ -179,18 +179,9 @@ def bench_strip(frames, qp, reduced_qp=None):
     row["profile"] = _profile(model, spec, truth(frames // 4), results[frames // 4].u)
     rows = [row]
     if reduced_qp:
-        # the estimator's box is +-1 N a pad, 120x the force of the nominal 20 % tip deflection:
-        # train on the working range, each pad within +-3x the nominal force
-        train = dict(STRIP_TRAINING, fraction=3 * dv.strip_nominal_force() / spec.upper[0])
         rows.append(_reduced_row("strip", model, dataclasses.replace(spec, qp=reduced_qp), p, targets,
-                                 np.zeros((frames, 0)), U_true, results, train))
+                                 np.zeros((frames, 0)), U_true, results, dv.reduced_training("strip", spec)))
     return rows
-
-
-# reduced-model training (fem_jax.reduced.build_reduced): samples of the actuation box and the
-# tolerances of the basis (relative projection error) and of ECSW (relative force-fit error)
-STRIP_TRAINING = dict(n_samples=48, pod_tol=1e-4, ecsw_tol=1e-3)
-FINGER_TRAINING = dict(n_samples=36, pod_tol=1e-4, ecsw_tol=1e-4)
 
 
 def main(argv=None):

@@ -1,14 +1,16 @@
 """Benchmark of the forward solve and its implicit gradient on both devices.
 
-    python -m experiments.bench_fem [--repeats 5] [--skip-reference] [--skip-jaxfem]
+    python -m experiments.bench_fem [--repeats 5] [--skip-reference] [--skip-jaxfem] [--skip-reduced]
 
 Prints one JSON object per device: dofs, element, forward_ms (median Newton solve to
 convergence from the undeformed state at the nominal load, after a warm-up compile),
 forward_grad_ms (forward plus the gradient of the tip position w.r.t. E, nu and the loads),
 newton_iters, rss_mb, discretization_err_pct (tip deflection against its Richardson
-extrapolation from the default mesh and two uniform refinements, cells / 2 and / 3, the
+extrapolation from the default mesh and two refinements, every cell size / 2 and / 3, the
 convergence order estimated from the three; the finest has >= 8x the DOFs and its own
-deviation is reported too) and, on the strip row, jaxfem_forward_ms (same
+deviation is reported too), reduced_forward_ms (the same solve, from rest, on the reduced
+model of the deployment estimator -- fem_jax.reduced, trained as dv.reduced_training says --
+with its tip error against the full model) and, on the strip row, jaxfem_forward_ms (same
 mesh, Neo-Hookean material and load in jax-fem, run in its own environment made by
 experiments/jaxfem/setup_env.sh; null with a reason when that environment is absent).
 """
@@ -34,9 +36,16 @@ from fem_jax import devices as dv  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 DEVICES = {
-    "strip": dict(build=dv.strip_model, max_cell=dv.STRIP_MAX_CELL),
-    "finger": dict(build=dv.finger_model, max_cell=dv.FINGER_MAX_CELL),
+    "strip": dict(build=dv.strip_model, max_cell=dv.STRIP_MAX_CELL, min_cell=dv.STRIP_MIN_CELL),
+    "finger": dict(build=dv.finger_model, max_cell=dv.FINGER_MAX_CELL, min_cell=dv.FINGER_MIN_CELL),
 }
+
+
+def _refined(device: str, k: float):
+    """The device's default mesh with every cell size (largest and, where graded, smallest) / k."""
+    spec = DEVICES[device]
+    min_cell = None if spec["min_cell"] is None else spec["min_cell"] / k
+    return spec["build"](max_cell=tuple(c / k for c in spec["max_cell"]), min_cell=min_cell)
 
 
 def _tip_deflection(model, params):
@@ -91,9 +100,32 @@ def _jaxfem(model, params) -> tuple[float | None, str | None]:
     return row.get("forward_ms"), None
 
 
-def bench(device: str, repeats: int, reference: bool, jaxfem: bool) -> dict:
+def _reduced_forward(device: str, model, params, repeats: int) -> dict:
+    """The nominal solve from rest on the deployment estimator's reduced model (trained on its
+    inverse problem's actuation box; the strip's on all six pads): time and tip error."""
+    from fem_jax import reduced as rd
+    p0 = fj.make_params(model, **(dv.STRIP_MATERIAL if device == "strip" else dv.FINGER_MATERIAL))
+    spec = (dv.strip_spec(model, p0, pads=model.static.pad_names) if device == "strip"
+            else dv.finger_spec(model, p0))
+    t = time.perf_counter()
+    rm = rd.build_reduced(model, spec, p0, **dv.reduced_training(device, spec), progress=False)
+    train_s = time.perf_counter() - t
+    res = rd.reduced_equilibrium(rm, params)  # warm-up compile
+    ms = _median_ms(lambda: rd.reduced_equilibrium(rm, params).u, max(repeats, 30))
+    rest = fj.effector_positions(model, jnp.zeros((model.nodes.shape[0], 3)), "tip")
+    _, U = fj.solve_full(model, params)
+    U_red = fj.full_displacement(model, rm.V @ res.u)
+    tip_full = fj.effector_positions(model, U, "tip") - rest
+    tip_red = fj.effector_positions(model, U_red, "tip") - rest
+    return dict(reduced_forward_ms=round(ms, 3), reduced_newton_iters=int(res.iterations),
+                reduced_converged=bool(res.converged), reduced_modes=rm.static.n_modes,
+                reduced_quadrature_points=rm.static.n_points, reduced_train_s=round(train_s, 1),
+                reduced_tip_err_pct=round(100 * float(jnp.linalg.norm(tip_red - tip_full) / jnp.linalg.norm(tip_full)), 4))
+
+
+def bench(device: str, repeats: int, reference: bool, jaxfem: bool, reduced: bool) -> dict:
     spec = DEVICES[device]
-    model = spec["build"](max_cell=spec["max_cell"])
+    model = _refined(device, 1.0)
     params = dv.nominal_params(model, device)
     solve = lambda p: fj.equilibrium(model, p)
     res = solve(params)  # warm-up compile
@@ -113,7 +145,7 @@ def bench(device: str, repeats: int, reference: bool, jaxfem: bool) -> dict:
     if reference:
         deflections, dofs = [], []
         for k in (1.0, 2.0, 3.0):
-            m = model if k == 1.0 else spec["build"](max_cell=tuple(c / k for c in spec["max_cell"]))
+            m = model if k == 1.0 else _refined(device, k)
             d, r = _tip_deflection(m, dv.nominal_params(m, device))
             print(f"  {device}: mesh cells / {k:g}: {m.static.n_free} DOFs, tip {1e3 * d:.4f} mm, "
                   f"converged {bool(r.converged)}", file=sys.stderr, flush=True)
@@ -127,6 +159,8 @@ def bench(device: str, repeats: int, reference: bool, jaxfem: bool) -> dict:
                    convergence_order=None if order is None else round(order, 2),
                    extrapolated_tip_deflection_mm=None if extrapolated is None else round(1e3 * extrapolated, 4),
                    discretization_err_pct=None if extrapolated is None else round(100 * abs(d0 - extrapolated) / extrapolated, 3))
+    if reduced:
+        row.update(_reduced_forward(device, model, params, repeats))
     if device == "strip":
         ms, why = _jaxfem(model, params) if jaxfem else (None, "skipped (--skip-jaxfem)")
         row["jaxfem_forward_ms"] = ms
@@ -141,9 +175,11 @@ def main(argv=None):
     ap.add_argument("--devices", nargs="+", default=list(DEVICES))
     ap.add_argument("--skip-reference", action="store_true")
     ap.add_argument("--skip-jaxfem", action="store_true")
+    ap.add_argument("--skip-reduced", action="store_true", help="skip training the reduced model")
     a = ap.parse_args(argv)
     for device in a.devices:
-        print(json.dumps(bench(device, a.repeats, not a.skip_reference, not a.skip_jaxfem)), flush=True)
+        print(json.dumps(bench(device, a.repeats, not a.skip_reference, not a.skip_jaxfem, not a.skip_reduced)),
+              flush=True)
 
 
 if __name__ == "__main__":

@@ -75,6 +75,7 @@ class FingerGeometry:
 STRIP_MAX_CELL = (0.006, 0.010, 0.002)
 STRIP_MIN_CELL = 0.001
 FINGER_MAX_CELL = (0.010, 0.009, 0.0105)
+FINGER_MIN_CELL = None
 
 STRIP_MATERIAL = dict(E=30e6, nu=0.45, density=1200.0)   # TPU 95A, anchors.md range 24-247 MPa
 FINGER_MATERIAL = dict(E=1.37e6, nu=0.45, density=1100.0)  # the paper's identified E
@@ -162,14 +163,14 @@ def strip_pads(g: StripGeometry = StripGeometry()) -> tuple:
 
 
 def finger_mesh(max_cell=FINGER_MAX_CELL, element="TET10", g: FingerGeometry = FingerGeometry(),
-                stl: Path | None = None, min_cell: float | None = None) -> Mesh:
+                stl: Path | None = None, min_cell: float | None = FINGER_MIN_CELL, grade_at: tuple | None = None) -> Mesh:
     """Mesh the finger STL with named sets: clamped (x = 0), chamber faces, the constraint
     layer (bottom nodes on the mid-width line, ordered along x), sensor points on it,
     markers on the side y = 0 at mid-base height (last at the tip)."""
     stl = Path(stl or MESH_DIR / "finger.stl")
     if not stl.exists():
         write_finger_stl(g, stl)
-    mesh, lines, solid = mesh_from_stl(stl, max_cell, element, name="finger", min_cell=min_cell)
+    mesh, lines, solid = mesh_from_stl(stl, max_cell, element, name="finger", min_cell=min_cell, grade_at=grade_at)
     bottom = _nodes_on(mesh, 2, 0.0)
     y_line = mesh.nodes[bottom, 1][np.argmin(np.abs(mesh.nodes[bottom, 1] - g.width / 2))]
     layer = bottom[np.abs(mesh.nodes[bottom, 1] - y_line) < 1e-9]
@@ -199,11 +200,13 @@ def strip_model(material="neo_hookean", max_cell=STRIP_MAX_CELL, element="TET10"
 
 
 def finger_model(material="neo_hookean", max_cell=FINGER_MAX_CELL, element="TET10",
-                 g: FingerGeometry = FingerGeometry(), min_cell: float | None = None) -> Model:
-    """min_cell [m]: grade the grid from this size at the walls (None: uniform, the default;
-    meshes/README.md has the accuracy of both)."""
-    return build_model(finger_mesh(max_cell, element, g, min_cell=min_cell), material, pads=finger_pads(g),
-                       constraint_EA=g.layer_EA)
+                 g: FingerGeometry = FingerGeometry(), min_cell: float | None = FINGER_MIN_CELL,
+                 grade_at: tuple | None = None) -> Model:
+    """min_cell [m]: grade the grid from this size (None: uniform, the default); grade_at: per
+    axis the coordinates [m] to grade towards (None: every wall). meshes/README.md has the
+    accuracy of each."""
+    return build_model(finger_mesh(max_cell, element, g, min_cell=min_cell, grade_at=grade_at), material,
+                       pads=finger_pads(g), constraint_EA=g.layer_EA)
 
 
 def strip_nominal_force(g: StripGeometry = StripGeometry(), E=STRIP_MATERIAL["E"], deflection=0.2) -> float:
@@ -262,3 +265,19 @@ def strip_spec(model: Model, params: Params, pads: tuple | None = None, f_max: f
     n = len(pads)
     return make_spec(model, params, pads, (False,) * n, (-f_max,) * n, (f_max,) * n, "sensor", "angles",
                      eps=eps, **kw)
+
+
+# ---------------------------------------------------------------- reduced-model defaults
+
+def reduced_training(device: str, spec) -> dict:
+    """Keyword arguments of `reduced.build_reduced` for a device's inverse problem `spec`:
+    training samples, the basis' relative projection error and ECSW's relative force-fit error
+    (README: the accuracy and speed they give). The strip's box is +-1 N a pad, 120x the force
+    of the nominal 20 % tip deflection, so it trains on the working range, each pad within +-3x
+    that force; the finger trains on its whole box."""
+    if device == "strip":
+        return dict(n_samples=48, pod_tol=1e-4, ecsw_tol=1e-3,
+                    fraction=3 * strip_nominal_force() / float(np.max(np.abs(spec.upper))))
+    if device == "finger":
+        return dict(n_samples=36, pod_tol=1e-4, ecsw_tol=1e-4)
+    raise ValueError(f"unknown device {device!r}; 'strip' or 'finger'")

@@ -391,8 +391,9 @@ def tangent_values(model: Model, u: jax.Array, params: Params) -> jax.Array:
     nnz = model.static.nnz
     mat = model.static.material
 
-    He = element_stiffness(mat, U[model.cells], model.dNdX, model.qweights, params.E, params.nu)
-    data = jnp.zeros(nnz + 1, u.dtype).at[model.tet_map.ravel()].add((params.scale * He).ravel())
+    # the scale factor goes into the quadrature weights: one pass over the element matrices less
+    He = element_stiffness(mat, U[model.cells], model.dNdX, params.scale * model.qweights, params.E, params.nu)
+    data = jnp.zeros(nnz + 1, u.dtype).at[model.tet_map.ravel()].add(He.ravel())
     if model.chamber.shape[0]:
         x = model.nodes + U
         Hf = jax.vmap(jax.hessian(lambda xf: _face_volume(xf.reshape(6, 3))))(

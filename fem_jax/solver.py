@@ -28,8 +28,10 @@ class NewtonOptions(NamedTuple):
     """Static solver settings (hashable; part of the compile key).
 
     rtol: converged when ||r|| <= rtol * ||f_ext|| (f_ext = load vector at u = 0, pressure
-    included) [-]; stall_rtol: also converged when ||r|| <= stall_rtol * ||f_ext|| and a
-    Newton step no longer halves it (round-off floor); max_iters: total Newton iterations over all load steps; max_step_iters:
+    included) [-]; stall_rtol: also converged when ||r|| <= stall_rtol * ||f_ext|| and either
+    a Newton step no longer halves it (round-off floor) or the last Newton correction was
+    below step_rtol * ||u|| (quadratic convergence leaves an error of order step^2, under
+    round-off: this saves the iteration that would only find the floor) [-]; max_iters: total Newton iterations over all load steps; max_step_iters:
     iterations before a load step is halved; free_steps: the first Newton steps of a load
     step are taken in full (halved only while the energy is not finite), later ones must
     decrease the energy (Armijo) -- and a load step whose energy after `free_steps` is above
@@ -40,6 +42,7 @@ class NewtonOptions(NamedTuple):
 
     rtol: float = 1e-8
     stall_rtol: float = 1e-6
+    step_rtol: float = 1e-8
     max_iters: int = 200
     max_step_iters: int = 25
     free_steps: int = 5
@@ -139,9 +142,11 @@ def newton_loop(energy_fn, residual_fn, direction_fn, params: Params, u0: jax.Ar
         # round-off floor: Newton no longer halves |r|, and |r| is small against the load or
         # the last step was at round-off level against u (tiny loads, where |f_ext| is itself
         # below the internal forces' round-off)
-        tiny_step = jnp.linalg.norm(c["du_back"]) <= 1e-10 * jnp.linalg.norm(u)
+        last_step = jnp.linalg.norm(c["du_back"])
+        tiny_step = last_step <= 1e-10 * jnp.linalg.norm(u)
         stalled = (k > 0) & (rn > 0.5 * c["rn_prev"]) & ((rn <= opts.stall_rtol * ref * t) | tiny_step)
-        ok = (rn <= tol * t) | stalled
+        settled = (k > 0) & (last_step <= opts.step_rtol * jnp.linalg.norm(u)) & (rn <= opts.stall_rtol * ref * t)
+        ok = (rn <= tol * t) | stalled | settled
         bad = (~jnp.isfinite(rn)) | (k >= opts.max_step_iters)
 
         def accept(c):
