@@ -1,6 +1,6 @@
 """Benchmark of the forward solve and its implicit gradient on both devices.
 
-    python -m experiments.bench_fem [--repeats 5] [--skip-reference] [--skip-jaxfem] [--skip-reduced]
+    python -m experiments.bench_fem [--repeats 15] [--skip-reference] [--skip-jaxfem] [--skip-reduced]
 
 Prints one JSON object per device: dofs, element, forward_ms (median Newton solve to
 convergence from the undeformed state at the nominal load, after a warm-up compile),
@@ -171,7 +171,7 @@ def bench(device: str, repeats: int, reference: bool, jaxfem: bool, reduced: boo
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--repeats", type=int, default=15)  # this machine varies: a median of 15
     ap.add_argument("--devices", nargs="+", default=list(DEVICES))
     ap.add_argument("--skip-reference", action="store_true")
     ap.add_argument("--skip-jaxfem", action="store_true")

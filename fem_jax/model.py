@@ -31,7 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .element import TRI_QUAD_POINTS, TRI_QUAD_WEIGHTS, element_geometry, tet_shape, tri_shape
-from .materials import inv3, check_material, energy_density, first_piola, lame, material_tangent
+from .materials import check_material, energy_density, first_piola, inv3, lame, material_tangent
 from .mesh import SYMMETRY_SETS, Mesh, MeshError, boundary_faces, check_mesh, embed_points, face_centroids_normals
 
 
