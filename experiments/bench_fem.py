@@ -48,10 +48,14 @@ def _refined(device: str, k: float):
     return spec["build"](max_cell=tuple(c / k for c in spec["max_cell"]), min_cell=min_cell)
 
 
+def _tip_displacement(model, U):
+    """Displacement (3,) [m] of the tip point at nodal displacement U (n_nodes, 3)."""
+    return (fj.effector_positions(model, U, "tip") - fj.effector_positions(model, jnp.zeros_like(U), "tip"))[0]
+
+
 def _tip_deflection(model, params):
     res, U = fj.solve_full(model, params)
-    tip = fj.effector_positions(model, U, "tip") - fj.effector_positions(model, jnp.zeros_like(U), "tip")
-    return float(jnp.linalg.norm(tip)), res
+    return float(jnp.linalg.norm(_tip_displacement(model, U))), res
 
 
 def richardson(values, refinements=(1.0, 2.0, 3.0)):
@@ -100,11 +104,12 @@ def _jaxfem(model, params) -> tuple[float | None, str | None]:
     return row.get("forward_ms"), None
 
 
-def _reduced_forward(device: str, model, params, repeats: int) -> dict:
+def _reduced_forward(device: str, model, params, u_full, repeats: int) -> dict:
     """The nominal solve from rest on the deployment estimator's reduced model (trained on its
-    inverse problem's actuation box; the strip's on all six pads): time and tip error."""
+    inverse problem's actuation box; the strip's on all six pads): time and tip error against
+    the full model's solution u_full (n_free,)."""
     from fem_jax import reduced as rd
-    p0 = fj.make_params(model, **(dv.STRIP_MATERIAL if device == "strip" else dv.FINGER_MATERIAL))
+    p0 = fj.scale_loads(params, 0.0)  # the material, unloaded
     spec = (dv.strip_spec(model, p0, pads=model.static.pad_names) if device == "strip"
             else dv.finger_spec(model, p0))
     t = time.perf_counter()
@@ -112,11 +117,8 @@ def _reduced_forward(device: str, model, params, repeats: int) -> dict:
     train_s = time.perf_counter() - t
     res = rd.reduced_equilibrium(rm, params)  # warm-up compile
     ms = _median_ms(lambda: rd.reduced_equilibrium(rm, params).u, max(repeats, 30))
-    rest = fj.effector_positions(model, jnp.zeros((model.nodes.shape[0], 3)), "tip")
-    _, U = fj.solve_full(model, params)
-    U_red = fj.full_displacement(model, rm.V @ res.u)
-    tip_full = fj.effector_positions(model, U, "tip") - rest
-    tip_red = fj.effector_positions(model, U_red, "tip") - rest
+    tip_full = _tip_displacement(model, fj.full_displacement(model, u_full))
+    tip_red = _tip_displacement(model, fj.full_displacement(model, rm.V @ res.u))
     return dict(reduced_forward_ms=round(ms, 3), reduced_newton_iters=int(res.iterations),
                 reduced_converged=bool(res.converged), reduced_modes=rm.static.n_modes,
                 reduced_quadrature_points=rm.static.n_points, reduced_train_s=round(train_s, 1),
@@ -160,7 +162,7 @@ def bench(device: str, repeats: int, reference: bool, jaxfem: bool, reduced: boo
                    extrapolated_tip_deflection_mm=None if extrapolated is None else round(1e3 * extrapolated, 4),
                    discretization_err_pct=None if extrapolated is None else round(100 * abs(d0 - extrapolated) / extrapolated, 3))
     if reduced:
-        row.update(_reduced_forward(device, model, params, repeats))
+        row.update(_reduced_forward(device, model, params, res.u, repeats))
     if device == "strip":
         ms, why = _jaxfem(model, params) if jaxfem else (None, "skipped (--skip-jaxfem)")
         row["jaxfem_forward_ms"] = ms

@@ -114,15 +114,23 @@ def first_piola(material: str, F, E, nu):
     raise ValueError(f"unknown material {material!r}; choose one of {MATERIALS}")
 
 
+def neo_hookean_tangent_terms(F, E, nu):
+    """What the closed-form Neo-Hookean tangent is made of, at a batch of F (g, 3, 3):
+    H = F^-T (g, 3, 3), the coefficient of its H_il H_kj term mu - lam ln J (g,) [Pa], and
+    (mu, lam) [Pa]; `material_tangent` and the element stiffness of `model` contract them."""
+    mu, lam = lame(E, nu)
+    H = jax.vmap(lambda X: inv3(X).T)(F)
+    lnJ = jnp.log(jnp.einsum("gi,gi->g", F[:, 0], jnp.cross(F[:, 1], F[:, 2])))
+    return H, mu - lam * lnJ, mu, lam
+
+
 def material_tangent(material, F, E, nu):
     """C = dP/dF (g, 3, 3, 3, 3) [Pa] at a batch of F (g, 3, 3): closed form for the
     Neo-Hookean law (C_ijkl = mu d_ik d_jl + (mu - lam ln J) H_il H_kj + lam H_ij H_kl, H = F^-T;
     three times cheaper than autodiff here), forward-mode autodiff of `first_piola` otherwise."""
     if material == "neo_hookean":
-        mu, lam = lame(E, nu)
-        H = jax.vmap(lambda X: inv3(X).T)(F)
-        lnJ = jnp.log(jnp.einsum("gi,gi->g", F[:, 0], jnp.cross(F[:, 1], F[:, 2])))
-        a = (mu - lam * lnJ)[:, None, None, None, None]
+        H, a, mu, lam = neo_hookean_tangent_terms(F, E, nu)
+        a = a[:, None, None, None, None]
         return (mu * jnp.eye(9).reshape(1, 3, 3, 3, 3) + a * jnp.einsum("gil,gkj->gijkl", H, H)
                 + lam * H[:, :, :, None, None] * H[:, None, None, :, :])
     return jax.vmap(jax.jacfwd(first_piola, argnums=1), in_axes=(None, 0, None, None))(material, F, E, nu)

@@ -31,7 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .element import TRI_QUAD_POINTS, TRI_QUAD_WEIGHTS, element_geometry, tet_shape, tri_shape
-from .materials import check_material, energy_density, first_piola, inv3, lame, material_tangent
+from .materials import check_material, energy_density, first_piola, material_tangent, neo_hookean_tangent_terms
 from .mesh import SYMMETRY_SETS, Mesh, MeshError, boundary_faces, check_mesh, embed_points, face_centroids_normals
 
 
@@ -295,19 +295,17 @@ def element_stiffness(material, ue, dNdX, w, E, nu):
     h_a = H G_a: three rank-n_q products per element instead of the 9 x 9 tangent contracted
     with every node pair (2.5x faster assembly). Other laws contract `material_tangent`."""
     n_el, n_q, n_en, _ = dNdX.shape
-    F = jnp.eye(3) + jnp.einsum("eai,eqaj->eqij", ue, dNdX)
+    F = jax.vmap(_deformation_gradients)(ue, dNdX).reshape(-1, 3, 3)
     if material == "neo_hookean":
-        mu, lam = lame(E, nu)
-        H = jax.vmap(lambda X: inv3(X).T)(F.reshape(-1, 3, 3)).reshape(F.shape)
-        lnJ = jnp.log(jnp.einsum("eqi,eqi->eq", F[..., 0], jnp.cross(F[..., 1], F[..., 2])))
-        h = jnp.einsum("eqij,eqaj->eqai", H, dNdX).reshape(n_el, n_q, 3 * n_en)
+        H, a, mu, lam = neo_hookean_tangent_terms(F, E, nu)
+        h = jnp.einsum("eqij,eqaj->eqai", H.reshape(n_el, n_q, 3, 3), dNdX).reshape(n_el, n_q, 3 * n_en)
         K_lam = jnp.einsum("eq,eqx,eqy->exy", w * lam, h, h).reshape(n_el, n_en, 3, n_en, 3)
         # (mu - lam ln J) h_bi h_ak: the same product with the node indices swapped
-        K_geo = jnp.einsum("eq,eqx,eqy->exy", w * (mu - lam * lnJ), h, h).reshape(n_el, n_en, 3, n_en, 3)
+        K_geo = jnp.einsum("eq,eqx,eqy->exy", w * a.reshape(n_el, n_q), h, h).reshape(n_el, n_en, 3, n_en, 3)
         gram = jnp.einsum("eq,eqaj,eqbj->eab", w * mu, dNdX, dNdX)
         K = K_lam + K_geo.transpose(0, 3, 2, 1, 4) + gram[:, :, None, :, None] * jnp.eye(3)[None, None, :, None, :]
     else:
-        C = material_tangent(material, F.reshape(-1, 3, 3), E, nu).reshape(n_el, n_q, 3, 3, 3, 3)
+        C = material_tangent(material, F, E, nu).reshape(n_el, n_q, 3, 3, 3, 3)
         K = jnp.einsum("eq,eqijkl,eqaj,eqbl->eaibk", w, C, dNdX, dNdX)
     return K.reshape(n_el, 3 * n_en, 3 * n_en)
 

@@ -142,10 +142,10 @@ def newton_loop(energy_fn, residual_fn, direction_fn, params: Params, u0: jax.Ar
         # round-off floor: Newton no longer halves |r|, and |r| is small against the load or
         # the last step was at round-off level against u (tiny loads, where |f_ext| is itself
         # below the internal forces' round-off)
-        last_step = jnp.linalg.norm(c["du_back"])
-        tiny_step = last_step <= 1e-10 * jnp.linalg.norm(u)
-        stalled = (k > 0) & (rn > 0.5 * c["rn_prev"]) & ((rn <= opts.stall_rtol * ref * t) | tiny_step)
-        settled = (k > 0) & (last_step <= opts.step_rtol * jnp.linalg.norm(u)) & (rn <= opts.stall_rtol * ref * t)
+        last_step, un = jnp.linalg.norm(c["du_back"]), jnp.linalg.norm(u)
+        below_stall = rn <= opts.stall_rtol * ref * t
+        stalled = (k > 0) & (rn > 0.5 * c["rn_prev"]) & (below_stall | (last_step <= 1e-10 * un))
+        settled = (k > 0) & (last_step <= opts.step_rtol * un) & below_stall
         ok = (rn <= tol * t) | stalled | settled
         bad = (~jnp.isfinite(rn)) | (k >= opts.max_step_iters)
 
