@@ -12,7 +12,10 @@ its reference implementation. In short:
 
 The writer validates exactly as the loader does, writes into a temporary sibling directory and
 renames it into place, and never overwrites: what is on disk is always a complete, valid recording.
-Every problem is a `DatasetError` naming the file, the field and what is wrong with it.
+Every problem is a `DatasetError` naming the file, the field and what is wrong with it. Beyond
+types and shapes, values must be physically plausible (`PLAUSIBLE`, `CLOCK_TOLERANCE_S`,
+`MAX_GAP_INTERVALS`, `PIXEL_MARGIN`; the table in datasets/README.md): a recording in the wrong unit
+or with a broken clock is refused, never turned into a confident wrong answer downstream.
 
 All quantities in SI units (s, Ω, V, N, Pa, Hz, m); camera coordinates in pixels, ADC readings in counts.
 """
@@ -20,12 +23,15 @@ All quantities in SI units (s, Ω, V, N, Pa, Hz, m); camera coordinates in pixel
 from __future__ import annotations
 
 import dataclasses
+import errno
+import io
 import json
 import math
 import os
 import re
 import secrets
 import shutil
+import stat
 import zipfile
 from pathlib import Path, PurePosixPath
 from typing import Any, Callable, Mapping
@@ -33,7 +39,8 @@ from typing import Any, Callable, Mapping
 import numpy as np
 
 __all__ = [
-    "CAMERA_FILE", "DATASET_FORMAT", "PROTOCOLS", "RECORDING_FORMAT", "RIGS", "TRUTH_FILE", "UNITS",
+    "CAMERA_FILE", "CLOCK_TOLERANCE_S", "DATASET_FORMAT", "MAX_GAP_INTERVALS", "PIXEL_MARGIN", "PLAUSIBLE",
+    "PROTOCOLS", "RECORDING_FORMAT", "RIGS", "TRUTH_FILE", "UNITS",
     "Dataset", "DatasetError", "Recording", "SerialFormatError", "Stream",
     "expected_streams", "format_sensor_line", "load_dataset", "load_recording",
     "parse_sensor_line", "resistance_ohm", "stream_meta", "write_dataset", "write_recording",
@@ -55,10 +62,39 @@ class SerialFormatError(DatasetError):
     """A line from the sensor board's serial port is malformed (syntax, field count, checksum)."""
 
 
+CLOCK_TOLERANCE_S = 1.0
+"""[s] every stream's clock is zeroed at the recording's start: its first sample lies within this of
+t = 0 and its last within this of `duration_s` (the lab's latencies are 3-50 ms; a drift of 100 ppm
+over a 15-min recording is 0.09 s). An unzeroed or shifted clock would put every frame elsewhere."""
+
+MAX_GAP_INTERVALS = 10
+"""No interval between consecutive samples may exceed this many nominal intervals 1/rate_hz (up to 9
+dropped samples in a row: 0.33 s at 30 Hz, 0.1 s at 100 Hz). A longer gap is a clock jump or lost
+data, which alignment would interpolate across: split the recording there instead."""
+
+PIXEL_MARGIN = 0.5
+"""Marker pixels lie within the image widened by this fraction of its size on each side (x in
+[-m w, (1 + m) w], y in [-m h, (1 + m) h]): undistorted or sub-pixel coordinates may leave the frame
+a little, a tracked marker cannot be far outside it."""
+
+PLAUSIBLE: dict[str, tuple[float, float, str]] = {
+    "px": (-1e5, 1e5, "no camera has 100,000 pixels across"),
+    "N": (-1e3, 1e3, "1 kN crushes any soft robot on a bench"),
+    "Pa": (-110e3, 1e6, "gauge: below -110 kPa is beyond vacuum on Earth, above 1 MPa no elastomer chamber "
+                        "holds"),
+}
+"""unit → (low, high, why): the range any value in that unit must lie in, on any plausible soft-robot
+bench (deliberately generous: it catches wrong units and scales, not unusual experiments). Marker
+pixels are also checked against the camera's image (`PIXEL_MARGIN`) when a dataset is loaded; ADC
+counts against the board's range (1 … cmax − 1)."""
+
+_FLOAT_BYTES = (4, 8)  # float32, float64 (either byte order); float16 has 11 bits: 0.25 px at 500 px
+
+
 @dataclasses.dataclass(frozen=True)
 class _Field:
     unit: str
-    kind: str  # "time" (float64), "float" (any float dtype, loaded as float64), "count" (any integer dtype)
+    kind: str  # "time" (float64), "float" (float32/float64, loaded as float64), "count" (any integer dtype)
     shape: tuple[str | int, ...]  # symbols are bound per stream; "n" is the number of samples
 
 
@@ -238,13 +274,21 @@ def _check_board(board: Any, file: Path, field: str = "board") -> int:
 
 def _check_counts(counts: np.ndarray, cmax: int, file: Path | str, field: str) -> None:
     """Counts outside [0, cmax] are impossible; 0 and cmax are the divider at a rail, where the
-    resistance is unbounded (short or open segment, or R_ref badly chosen): both are errors."""
+    resistance is unbounded (short or open segment, or R_ref badly chosen): both are errors.
+
+    Checked on the stored integer dtype, before any conversion, so the message shows the value on
+    disk (a uint64 above 2^63 is not shown as the negative int64 it would wrap to)."""
     for bad, what in (((counts < 0) | (counts > cmax), f"count out of ADC range [0, {cmax}]"),
                       ((counts == 0) | (counts == cmax), f"saturated ADC count (0 or {cmax}: divider at a rail)")):
         if bad.any():
             idx = _first_index(bad)
             where = f"frame {idx[0]}, segment {idx[1]}" if len(idx) == 2 else f"index {idx}"
-            raise _error(file, field, f"{what} at {where}: got {counts[idx]}")
+            value = int(counts[idx])
+            bits = counts.dtype.itemsize * 8
+            hint = ""
+            if counts.dtype.kind == "u" and value >= 2 ** (bits - 1):  # a negative number cast to unsigned?
+                hint = f" ({counts.dtype}; {value - 2 ** bits} wrapped to unsigned?)"
+            raise _error(file, field, f"{what} at {where}: got {value}{hint}")
 
 
 def resistance_ohm(counts: Any, board: Mapping[str, Any]) -> np.ndarray:
@@ -259,8 +303,8 @@ def resistance_ohm(counts: Any, board: Mapping[str, Any]) -> np.ndarray:
     counts = np.asarray(counts)
     if counts.dtype.kind not in "iu":
         raise _error("<counts>", None, f"expected integer ADC counts, got dtype {counts.dtype}")
-    counts = counts.astype(np.int64)  # unsigned cmax − c would wrap
     _check_counts(counts, cmax, "<counts>", "counts")
+    counts = counts.astype(np.int64)  # unsigned cmax − c would wrap
     return board["r_ref_ohm"] * counts / (cmax - counts)
 
 
@@ -382,6 +426,13 @@ def _check_stream(name: str, arrays: Mapping[str, Any], smeta: Mapping[str, Any]
     if not 0.5 < float(np.median(step)) * rate < 2.0:
         raise _error(file, "t", f"median sample interval {np.median(step):.6g} s does not match "
                      f"rate_hz = {rate} (expected ~{1 / rate:.6g} s): is t in seconds?")
+    # ... but the median hides a single jump: every interval is checked
+    gap = step > MAX_GAP_INTERVALS / rate
+    if gap.any():
+        i = int(np.argmax(gap)) + 1
+        raise _error(file, "t", f"gap of {step[i - 1]:.6g} s between t[{i - 1}] = {t[i - 1]:.6g} s and "
+                     f"t[{i}] = {t[i]:.6g} s, more than {MAX_GAP_INTERVALS} sample intervals "
+                     f"(1/rate_hz = {1 / rate:.6g} s): a clock jump or lost data")
 
     dims: dict[str, int] = {"n": len(t)}
     fields = {}
@@ -393,13 +444,16 @@ def _check_stream(name: str, arrays: Mapping[str, Any], smeta: Mapping[str, Any]
         if spec.kind == "count":
             if a.dtype.kind not in "iu":
                 raise _error(file, field, f"expected integer ADC counts, got dtype {a.dtype}")
+            _check_counts(a, cmax, file, field)  # on the stored dtype: the message shows the value on disk
             a = a.astype(np.int64)
-            _check_counts(a, cmax, file, field)
         else:
             if a.dtype.kind != "f":
                 raise _error(file, field, f"expected a float dtype, got {a.dtype}")
+            if a.dtype.itemsize not in _FLOAT_BYTES:  # float16: 11 significant bits, 0.25 px at 500 px
+                raise _error(file, field, f"expected dtype float32 or float64, got {a.dtype}")
             a = a.astype(np.float64)
             _check_finite(a, file, field)
+            _check_plausible(a, spec.unit, file, field)
         a.flags.writeable = False
         fields[field] = a
     t = t.copy()
@@ -424,12 +478,45 @@ def _tuple(items: tuple) -> str:
     return f"({', '.join(map(str, items))}{',' if len(items) == 1 else ''})"
 
 
+def _at(idx: tuple[int, ...]) -> str:
+    return f"frame {idx[0]}" + (f" (index {idx})" if len(idx) > 1 else "")
+
+
 def _check_finite(a: np.ndarray, file: Path, field: str) -> None:
     bad = ~np.isfinite(a)
     if bad.any():
         idx = _first_index(bad)
-        at = f"frame {idx[0]}" + (f" (index {idx})" if len(idx) > 1 else "")
-        raise _error(file, field, f"non-finite value {a[idx]} at {at}")
+        raise _error(file, field, f"non-finite value {a[idx]} at {_at(idx)}")
+
+
+def _check_plausible(a: np.ndarray, unit: str, file: Path, field: str) -> None:
+    """Every value within PLAUSIBLE[unit]: catches wrong units and scales (force in mN, pressure in
+    a wrong sign or unit, pixels of a diverged tracker)."""
+    if unit not in PLAUSIBLE:
+        return
+    lo, hi, why = PLAUSIBLE[unit]
+    bad = (a < lo) | (a > hi)
+    if bad.any():
+        idx = _first_index(bad)
+        raise _error(file, field, f"implausible value {a[idx]:.6g} {unit} at {_at(idx)}: expected {lo:g} to "
+                     f"{hi:g} {unit} ({why}; datasets/README.md, plausible ranges): wrong unit or scale?")
+
+
+def _check_spans(streams: Mapping[str, Stream], meta: Mapping[str, Any], root: Path) -> None:
+    """Every stream's clock covers the recording, [0, duration_s], to within CLOCK_TOLERANCE_S at
+    both ends (clocks are not synchronised, but each is zeroed at the recording's start)."""
+    duration, tol = meta["duration_s"], CLOCK_TOLERANCE_S
+    for name, s in streams.items():
+        file, t, last = root / meta["streams"][name]["file"], s.t, len(s.t) - 1
+        if abs(t[0]) > tol:
+            raise _error(file, "t", f"starts at t[0] = {t[0]:.6g} s, more than {tol:g} s from the recording's "
+                         f"start (t = 0): every stream's clock must be zeroed at the start of the recording")
+        if t[last] > duration + tol:
+            raise _error(file, "t", f"runs past the recording: t[{last}] = {t[last]:.6g} s > duration_s + "
+                         f"{tol:g} s = {duration + tol:.6g} s")
+        if t[last] < duration - tol:
+            raise _error(file, "t", f"ends early: t[{last}] = {t[last]:.6g} s < duration_s - {tol:g} s = "
+                         f"{duration - tol:.6g} s (a stream stopped, or duration_s is wrong)")
 
 
 def _check_recording(meta: Any, arrays: Mapping[str, Mapping[str, Any]], root: Path) -> dict[str, Stream]:
@@ -442,6 +529,7 @@ def _check_recording(meta: Any, arrays: Mapping[str, Mapping[str, Any]], root: P
         if name not in arrays:
             raise _error(file, None, f"missing file (stream '{name}')")
         streams[name] = _check_stream(name, arrays[name], smeta, file, cmax)
+    _check_spans(streams, meta, root)  # after every stream's own checks: a broken clock reads as that
     return streams
 
 
@@ -467,6 +555,39 @@ def _check_camera(camera: Any, file: Path) -> None:
     size = camera["image_size"]
     if not all(isinstance(s, int) and not isinstance(s, bool) and s > 0 for s in size):
         raise _error(file, "image_size", f"expected [width, height] in positive integer pixels, got {size!r}")
+    _check_intrinsics(np.asarray(camera["K"], dtype=float), size, file)
+
+
+def _check_intrinsics(K: np.ndarray, size: list[int], file: Path) -> None:
+    """A pinhole K = [[fx, s, cx], [0, fy, cy], [0, 0, 1]] (OpenCV's): fx, fy > 0 (a zero focal length
+    makes every marker NaN, a negative one mirrors the image) and the principal point inside the image."""
+    if K[1, 0] != 0 or K[2, 0] != 0 or K[2, 1] != 0 or not math.isclose(K[2, 2], 1.0, rel_tol=1e-9):
+        raise _error(file, "K", f"expected [[fx, s, cx], [0, fy, cy], [0, 0, 1]], got {K.tolist()}")
+    for name, (i, j) in (("fx", (0, 0)), ("fy", (1, 1))):
+        if not K[i, j] > 0:
+            raise _error(file, "K", f"focal length {name} = K[{i}][{j}] = {float(K[i, j])!r} px: expected > 0")
+    for name, i, extent in (("cx", 0, size[0]), ("cy", 1, size[1])):
+        if not 0 <= K[i, 2] <= extent:
+            raise _error(file, "K", f"principal point {name} = K[{i}][2] = {float(K[i, 2])!r} px outside the "
+                         f"image (0 to {extent} px; image_size = {list(size)})")
+
+
+def _check_pixels(camera: Mapping[str, Any], recordings: Mapping[str, Recording]) -> None:
+    """Marker pixels of every recording within the camera's image widened by PIXEL_MARGIN."""
+    w, h = camera["image_size"]
+    m = PIXEL_MARGIN
+    lo, hi = np.array([-m * w, -m * h]), np.array([(1 + m) * w, (1 + m) * h])
+    for rec in recordings.values():
+        file = rec.path / rec.meta["streams"]["camera"]["file"]
+        for field in ("markers_px", "base_px"):
+            a = rec["camera"][field]
+            bad = ((a < lo) | (a > hi)).any(axis=-1)
+            if bad.any():
+                idx = _first_index(bad)
+                x, y = a[idx]
+                raise _error(file, field, f"pixel ({x:g}, {y:g}) at {_at(idx)} outside the {w} x {h} image "
+                             f"widened by {m:g} of its size each side (x {lo[0]:g} to {hi[0]:g}, "
+                             f"y {lo[1]:g} to {hi[1]:g} px; camera.json image_size): not a tracked marker")
 
 
 def _check_dataset_meta(meta: Any, file: Path) -> None:
@@ -509,20 +630,81 @@ def _check_consistency(meta: dict[str, Any], recordings: Mapping[str, Recording]
 # ---------------------------------------------------------------------------------------------- loader
 
 
-def _read_json(file: Path) -> Any:
-    if not file.is_file():
-        raise _error(file, None, "missing file")
+_Truth = frozenset[tuple[int, int]]  # (st_dev, st_ino) of the truth files a loader must not open
+
+
+def _truth_files(*dirs: Path) -> _Truth:
+    """Identities (device, inode) of the truth files that may sit in these directories, from
+    os.stat alone: a truth file is never opened, and no directory is listed."""
+    ids = set()
+    for d in dirs:
+        try:
+            st = os.stat(d / TRUTH_FILE)
+        except OSError:
+            continue
+        if stat.S_ISREG(st.st_mode):
+            ids.add((st.st_dev, st.st_ino))
+    return frozenset(ids)
+
+
+def _unavailable(file: Path, e: OSError) -> str:
+    """What a path that cannot be stat'ed really is (a symlink loop is not a missing file)."""
+    if e.errno == errno.ELOOP:
+        return "symlink loop (resolving it never ends)"
+    if e.errno in (errno.ENOENT, errno.ENOTDIR):
+        if os.path.islink(file):
+            return f"broken symlink (points to {os.readlink(file)!r}, which does not exist)"
+        for p in file.parents:  # the file may be fine and a directory above it not
+            if os.path.islink(p) and not os.path.exists(p):
+                return f"missing file ({p} is a broken symlink to {os.readlink(p)!r})"
+            if os.path.exists(p) and not os.path.isdir(p):
+                return f"missing file ({p} is a file, not a directory)"
+        return "missing file"
+    if e.errno == errno.EACCES:
+        return "cannot access the file: permission denied (on a directory above it?)"
+    return f"cannot access the file: {e.strerror or e}"
+
+
+def _read_bytes(file: Path, truth: _Truth) -> bytes:
+    """The bytes of a regular file, after refusing anything else: a missing file, a broken symlink
+    or a symlink loop, a directory, a FIFO or device, and any file that *resolves* to a truth file
+    (by the resolved path's name or by inode: a symlink or a hard link to truth.json under any
+    name), which is refused before it is opened."""
     try:
-        return json.loads(file.read_text(encoding="utf-8"))
+        st = os.stat(file)
+    except OSError as e:
+        raise _error(file, None, _unavailable(file, e)) from None
+    if stat.S_ISDIR(st.st_mode):
+        raise _error(file, None, "is a directory, expected a file")
+    if not stat.S_ISREG(st.st_mode):
+        raise _error(file, None, "not a regular file (a FIFO, socket or device?)")
+    real = Path(os.path.realpath(file))
+    if real.name == TRUTH_FILE:
+        raise _error(file, None, f"resolves to {real}: the loader never reads the lab's ground truth")
+    if (st.st_dev, st.st_ino) in truth:
+        raise _error(file, None, f"resolves to {real}, the same file as {TRUTH_FILE} (a hard link): "
+                     f"the loader never reads the lab's ground truth")
+    try:
+        with open(file, "rb") as f:
+            return f.read()
+    except PermissionError:
+        raise _error(file, None, "cannot read the file: permission denied") from None
+    except OSError as e:
+        raise _error(file, None, f"cannot read the file: {e.strerror or e}") from None
+
+
+def _read_json(file: Path, truth: _Truth = frozenset()) -> Any:
+    data = _read_bytes(file, truth)
+    try:
+        return json.loads(data.decode("utf-8"))
     except (UnicodeDecodeError, json.JSONDecodeError) as e:
         raise _error(file, None, f"not valid JSON: {e}") from None
 
 
-def _read_npz(file: Path) -> dict[str, np.ndarray]:
-    if not file.is_file():
-        raise _error(file, None, "missing file")
+def _read_npz(file: Path, truth: _Truth = frozenset()) -> dict[str, np.ndarray]:
+    data = _read_bytes(file, truth)
     try:
-        npz = np.load(file, allow_pickle=False)  # never unpickle: a data file must not run code
+        npz = np.load(io.BytesIO(data), allow_pickle=False)  # never unpickle: a data file must not run code
         if isinstance(npz, np.lib.npyio.NpzFile):
             with npz:  # object arrays fail here, at access
                 return {key: npz[key] for key in npz.files}
@@ -534,12 +716,18 @@ def _read_npz(file: Path) -> dict[str, np.ndarray]:
 def load_recording(path: str | Path) -> Recording:
     """Load and validate one recording directory (meta.json + the .npz files it names).
 
-    Opens only the files meta.json names; raises DatasetError naming file, field and problem.
+    Opens only the files meta.json names, and none that resolves to a truth file (its own
+    directory's or its dataset's truth.json, or any file named so); raises DatasetError naming
+    file, field and problem.
     """
-    path = Path(path)
-    meta = _read_json(path / "meta.json")
+    return _load_recording(Path(path), frozenset())
+
+
+def _load_recording(path: Path, truth: _Truth) -> Recording:
+    truth = truth | _truth_files(path, path.parent)
+    meta = _read_json(path / "meta.json", truth)
     _check_recording_meta(meta, path / "meta.json")
-    arrays = {name: _read_npz(path / s["file"]) for name, s in meta["streams"].items()}
+    arrays = {name: _read_npz(path / s["file"], truth) for name, s in meta["streams"].items()}
     return Recording(path=path, meta=meta, streams=_check_recording(meta, arrays, path))
 
 
@@ -547,16 +735,19 @@ def load_dataset(path: str | Path) -> Dataset:
     """Load and validate a dataset directory: dataset.json, its camera file and every recording.
 
     Reads only the files dataset.json names and never lists the directory, so `truth.json` (the
-    lab's ground truth) is never opened nor seen. Raises DatasetError naming file, field and problem.
+    lab's ground truth) is never opened nor seen; a named file that resolves to a truth file (a
+    symlink or hard link) is refused unopened. Raises DatasetError naming file, field and problem.
     """
     path = Path(path)
     file = path / "dataset.json"
-    meta = _read_json(file)
+    guard = _truth_files(path)
+    meta = _read_json(file, guard)
     _check_dataset_meta(meta, file)
-    camera = _read_json(path / meta["camera"])
+    camera = _read_json(path / meta["camera"], guard)
     _check_camera(camera, path / meta["camera"])
-    recordings = {s: load_recording(path / rel) for s, rel in meta["recordings"].items()}
+    recordings = {s: _load_recording(path / rel, guard) for s, rel in meta["recordings"].items()}
     _check_consistency(meta, recordings, file)
+    _check_pixels(camera, recordings)
     return Dataset(path=path, rig=meta["rig"], description=meta["description"], camera=camera,
                    recordings=recordings)
 
@@ -698,6 +889,7 @@ def write_dataset(path: str | Path, dataset_meta: Mapping[str, Any], camera: Map
     _check_camera(camera, path / meta["camera"])
     prepared = {s: _prepare_recording(*recordings[s], path / rel) for s, rel in meta["recordings"].items()}
     _check_consistency(meta, prepared, file)
+    _check_pixels(camera, prepared)
     if truth is not None:
         _dumps(truth, path / TRUTH_FILE)  # fail before anything is written
 
@@ -716,6 +908,19 @@ def write_dataset(path: str | Path, dataset_meta: Mapping[str, Any], camera: Map
 # ------------------------------------------------------------------------------ serial line of the board
 
 _SENSOR_LINE = re.compile(r"S((?:,[0-9]+)+)\*([0-9A-Fa-f]{2})", re.ASCII)
+_T_US_DIGITS, _T_US_MAX = 20, 2 ** 64 - 1  # the board's 64-bit microsecond counter
+_COUNT_DIGITS, _COUNT_MAX = 10, 2 ** 32 - 1  # adc_bits <= 32
+
+
+def _max_line(n_seg: int) -> int:
+    """Longest line worth parsing [characters]: 8 segments make <= 60 bytes; anything over this bound
+    (n_seg fields of 10 digits, with room for a wrong field count) is not a board line."""
+    return max(4096, 64 + 2 * 11 * n_seg)
+
+
+def _excerpt(line: str | bytes) -> str:
+    """The line for a message: whole if short, else its start and its length."""
+    return repr(line) if len(line) <= 80 else f"{line[:60]!r}... ({len(line)} characters)"
 
 
 def _xor(payload: str) -> int:
@@ -732,32 +937,59 @@ def format_sensor_line(t_s: float, counts: Any) -> str:
     XX is the XOR of the bytes strictly between 'S' and '*', two uppercase hex digits (as NMEA 0183).
     """
     if isinstance(t_s, bool) or not isinstance(t_s, (int, float, np.integer, np.floating)) \
-            or not math.isfinite(t_s) or t_s < 0:
-        raise SerialFormatError(f"sensor line: 't_s': expected a finite time >= 0 s, got {t_s!r}")
+            or not math.isfinite(t_s) or t_s < 0 or round(float(t_s) * 1e6) > _T_US_MAX:
+        raise SerialFormatError(f"sensor line: 't_s': expected a finite time >= 0 s that fits the board's "
+                                f"64-bit microsecond counter, got {t_s!r}")
     counts = np.asarray(counts)
-    if counts.ndim != 1 or counts.size == 0 or counts.dtype.kind not in "iu" or (counts < 0).any():
-        raise SerialFormatError(f"sensor line: 'counts': expected (n_seg,) non-negative integers, got {counts!r}")
+    if counts.ndim != 1 or counts.size == 0 or counts.dtype.kind not in "iu" or (counts < 0).any() \
+            or (counts > _COUNT_MAX).any():
+        raise SerialFormatError(f"sensor line: 'counts': expected (n_seg,) integers in [0, 2^32 - 1], got {counts!r}")
     payload = "," + ",".join(str(int(v)) for v in (round(float(t_s) * 1e6), *counts))
     return f"S{payload}*{_xor(payload):02X}\n"
 
 
-def parse_sensor_line(line: str, n_seg: int = 8) -> tuple[float, np.ndarray]:
+def parse_sensor_line(line: str | bytes, n_seg: int = 8) -> tuple[float, np.ndarray]:
     """Parse one board line (see `format_sensor_line`) into (t_s [s], counts (n_seg,) int64).
 
+    line: str, or bytes/bytearray as pyserial's `readline` returns them (decoded as ASCII).
     Accepts a trailing "\\n" or "\\r\\n" and nothing else around the line. Raises SerialFormatError
-    on a malformed line, a bad checksum (checked before the field count, so a corrupted line reads
-    as corrupted) or a count of values other than n_seg.
+    (never another exception, whatever the input) on a line that is not str or bytes, not ASCII or
+    too long, malformed, a bad checksum (checked before the field count, so a corrupted line reads
+    as corrupted), a field longer than its type allows (t_us: 20 digits < 2^64, a count: 10 digits
+    < 2^32) or a count of values other than n_seg.
     """
+    if isinstance(line, (bytes, bytearray)):
+        try:
+            line = bytes(line).decode("ascii")
+        except UnicodeDecodeError as e:
+            raise SerialFormatError(f"sensor line {_excerpt(bytes(line))}: not ASCII: byte 0x{line[e.start]:02x} "
+                                    f"at index {e.start}") from None
+    elif not isinstance(line, str):
+        raise SerialFormatError(f"sensor line: expected a str or bytes line, got {type(line).__name__}")
+    if len(line) > _max_line(n_seg):
+        raise SerialFormatError(f"sensor line {_excerpt(line)}: too long: {len(line)} characters "
+                                f"(at most {_max_line(n_seg)} for {n_seg} segments)")
+    shown = _excerpt(line)
     body = line[:-2] if line.endswith("\r\n") else line[:-1] if line.endswith("\n") else line
     m = _SENSOR_LINE.fullmatch(body)
     if m is None:
-        raise SerialFormatError(f"sensor line {line!r}: malformed (expected 'S,<t_us>,<c0>,...*<XX>')")
+        raise SerialFormatError(f"sensor line {shown}: malformed (expected 'S,<t_us>,<c0>,...*<XX>')")
     payload, checksum = m.groups()
     if int(checksum, 16) != _xor(payload):
-        raise SerialFormatError(f"sensor line {line!r}: bad checksum: line says {checksum.upper()}, "
+        raise SerialFormatError(f"sensor line {shown}: bad checksum: line says {checksum.upper()}, "
                                 f"bytes give {_xor(payload):02X}")
-    values = [int(v) for v in payload[1:].split(",")]
+    fields = payload[1:].split(",")
+    for i, v in enumerate(fields):  # bounded before int(): no 1 MB integer, no overflow below
+        name, digits, limit, what = (("t_us", _T_US_DIGITS, _T_US_MAX, "the board's 64-bit microsecond counter")
+                                     if i == 0 else (f"c{i - 1}", _COUNT_DIGITS, _COUNT_MAX, "a 32-bit ADC count"))
+        if len(v) > digits:
+            kind = "a 64-bit counter" if i == 0 else "a 32-bit ADC"
+            raise SerialFormatError(f"sensor line {shown}: field {i} '{name}': {len(v)} digits "
+                                    f"(at most {digits}: {kind})")
+        if int(v) > limit:
+            raise SerialFormatError(f"sensor line {shown}: field {i} '{name}': {v} does not fit {what}")
+    values = [int(v) for v in fields]
     if len(values) != 1 + n_seg:
-        raise SerialFormatError(f"sensor line {line!r}: expected 1 + {n_seg} fields (t_us, counts), "
+        raise SerialFormatError(f"sensor line {shown}: expected 1 + {n_seg} fields (t_us, counts), "
                                 f"got {len(values)}")
     return values[0] / 1e6, np.array(values[1:], dtype=np.int64)
