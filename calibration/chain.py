@@ -81,43 +81,71 @@ def fem_params(est: Estimator, mp: ModelParams):
                        density=mat["density"])
 
 
+# A measured pressure this far outside the estimator's range (as a fraction of the range) is
+# sensor noise at its ends and is clipped into it (the sweeps read -10 Pa at rest); beyond it
+# the reading is bad input, never clipped: a clipped 1 MPa would give a wrong force, status 0.
+PRESSURE_NOISE_FRACTION = 0.01
+
+
+def measured_pressure(est: Estimator, pressure) -> np.ndarray:
+    """Measured chamber pressures [Pa] (any shape) checked against the estimator's range and
+    clipped into it within PRESSURE_NOISE_FRACTION of the range; ValueError naming the frames
+    that are non-finite or further out."""
+    p = np.asarray(pressure, float)
+    lo, hi = est.spec.lower[0], est.spec.upper[0]
+    tol = PRESSURE_NOISE_FRACTION * (hi - lo)
+    bad = ~np.isfinite(p) | (p < lo - tol) | (p > hi + tol)
+    if np.any(bad):
+        idx = np.flatnonzero(bad.ravel())
+        raise ValueError(f"{est.rig}: measured pressure outside the estimator's range [{lo:g}, {hi:g}] Pa "
+                         f"(+-{tol:g} Pa of sensor noise) at {idx.size} frame(s), first frame {idx[0]}: "
+                         f"{p.ravel()[idx[0]]:g} Pa")
+    return np.clip(p, lo, hi)
+
+
 def known_values(est: Estimator, pressure) -> jnp.ndarray:
-    return jnp.zeros(0) if est.rig == "strip" else jnp.reshape(jnp.asarray(pressure, float), (1,))
+    """The known actuation (n_known,) of one frame: the finger's measured pressure [Pa]
+    (checked by `measured_pressure`), nothing on the strip."""
+    if est.rig == "strip":
+        return jnp.zeros(0)
+    return jnp.reshape(jnp.asarray(measured_pressure(est, pressure), float), (1,))
 
 
 def estimate_frames(est: Estimator, mp: ModelParams, targets, pressure, pad_x, progress=False):
     """Run the estimator over frames (warm-started): targets (n, m), pressure (n,) [Pa], pad_x
     (n,) [m] contact point per frame (finger). Returns force (n,) [N] (finger: the contact force;
-    strip: NaN), markers (n, n_markers, 2) [m], status (n,) (inverse.STATUS_NAMES)."""
+    strip: NaN), markers (n, n_markers, 2) [m], status (n,) (inverse.Status; POOR_FIT and every
+    other non-CONVERGED frame is a failed frame). ValueError for a measured pressure out of range."""
     from tqdm import tqdm
 
     params = canonical_params(fem_params(est, mp))
     spec = est.spec
     n = len(targets)
+    pressure = measured_pressure(est, pressure) if est.rig == "finger" else pressure
     force = np.full(n, np.nan)
     markers = np.zeros((n, est.model.effectors["markers"][0].shape[0], 2))
     status = np.zeros(n, int)
     prev = None
     for k in tqdm(range(n), disable=not progress, desc=f"estimate {est.rig}", unit="frame", leave=False):
         model = est.model_for(None if est.rig == "strip" else float(pad_x[k]))
-        kv = known_values(est, np.clip(pressure[k], spec.lower[0], spec.upper[0])) if est.rig == "finger" else ()
+        kv = known_values(est, pressure[k]) if est.rig == "finger" else ()
         res = inv.estimate(model, spec, params, targets[k], kv, previous=prev, check=False)
         status[k] = int(res.status)
         markers[k] = np.asarray(res.markers)[:, (0, 2)]
         if est.rig == "finger":
             force[k] = float(res.lam[1])
-        prev = res if status[k] == inv.CONVERGED else None
+        prev = res if status[k] == inv.Status.CONVERGED else None
     return force, markers, status
 
 
 def chain_frame(est: Estimator, mp: ModelParams, target, pressure, pad_x, previous=None):
     """Differentiable chain of one frame: (force [N] (finger) or 0, markers (n_markers, 2) [m],
     EstimateResult) -- gradients w.r.t. mp and target by implicit differentiation of the
-    equilibrium and of the estimator's optimality conditions (inverse.differentiable_estimate)."""
-    spec = est.spec
+    equilibrium and of the estimator's optimality conditions (inverse.differentiable_estimate).
+    Only a frame whose res.status is Status.CONVERGED is an estimate: callers mask the others."""
     model = est.model_for(None if est.rig == "strip" else float(pad_x))
     params = fem_params(est, mp)
-    kv = known_values(est, jnp.clip(pressure, spec.lower[0], spec.upper[0])) if est.rig == "finger" else jnp.zeros(0)
-    lam, U, res = inv.differentiable_estimate(model, spec, params, target, kv, previous=previous)
+    kv = known_values(est, pressure)
+    lam, U, res = inv.differentiable_estimate(model, est.spec, params, target, kv, previous=previous)
     force = lam[1] if est.rig == "finger" else jnp.asarray(0.0)
     return force, effector_positions(model, U, "markers")[:, (0, 2)], res

@@ -22,13 +22,20 @@ included). The strip has no force data and gravity off, so its E and scale trade
 (tested) and are held at their nominal values; all its recordings are hand pushes, so its joint
 fit has only the regressor's targets and cannot add information to the staged one.
 
-Fits checkpoint every few steps (atomic) and resume from the checkpoint to the same result.
+The joint fit checkpoints every few steps (atomically, a data-only .npz with a checksum; see
+`write_checkpoint`) and resumes from the checkpoint to the same result, in a new process too.
+
+No confident wrong answers: every fit refuses non-finite inputs and losses with a FitError that
+names the session and frames; frames whose estimate is not Status.CONVERGED are left out of the
+joint loss (counted) and count as failed in every score (`frame_errors`).
 """
 from __future__ import annotations
 
+import dataclasses
+import hashlib
+import io
 import json
 import os
-import pickle
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -39,6 +46,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from fem_jax import inverse as inv
 from fem_jax.model import effector_positions, full_displacement
 from fem_jax.solver import equilibrium
 
@@ -52,6 +60,25 @@ MARKER_SCALE = 1e-3  # [m] marker errors are measured in mm in the losses
 FORCE_SCALE = 0.5  # [N] force errors in units of 0.5 N
 CONTACT_N = 0.05  # [N] a frame is in contact when the measured force exceeds this (issue 5)
 FORCE_RANGE = 5.0  # [N] force errors are scored relative to this range (issue 5)
+FAILED_PCT = 100.0  # [%] the error a frame whose estimate failed counts as, in every score
+
+
+class FitError(ValueError):
+    """A fit that refuses to go on: non-finite data or losses, or no frame estimated. The
+    message names the fit, the session and the frames (indices into the session's frames)."""
+
+
+def _require_finite(fit: str, session: str, frames, *arrays) -> None:
+    """FitError naming the frames (frames (n,), indices into the session) at which any of
+    `arrays` (each (n, ...), aligned with frames) is non-finite."""
+    bad = rg.nonfinite_samples(*arrays)
+    if len(bad):
+        raise FitError(f"{fit}: non-finite values in session {session!r} at frames "
+                       f"{rg.listed(np.asarray(frames)[bad])}")
+
+
+def _status_names(status) -> list[str]:
+    return [inv.Status(int(s)).name for s in status]
 
 
 @dataclass
@@ -89,14 +116,20 @@ def regressor_targets(params, data: RigData, session: str) -> np.ndarray:
 
 
 def training_set(data: RigData):
+    """The regressor's training samples: inputs x (n, ...) [ohm] and nominal shape vectors y
+    (n, m) of the valid frames of the training sessions (and the finger's sweeps); FitError
+    naming the session and frames where either is non-finite."""
     sessions = ["train"] + (["sweep"] if "sweep" in data.frames else [])
+    for s in sessions:  # row r of X[s] belongs to frame valid[s][r] (windows end at their frame)
+        _require_finite("regressor training set", s, data.valid[s], data.X[s], data.Y[s][data.valid[s]])
     x = np.concatenate([data.X[s] for s in sessions])
     y = np.concatenate([data.Y[s][data.valid[s]] for s in sessions])
     return x, y
 
 
 def fit_regressor(data: RigData, key, steps: int = 3000, lr: float = 2e-3, batch: int = 64):
-    """Stage 1: the regressor on nominal shape vectors of the training frames."""
+    """Stage 1: the regressor on nominal shape vectors of the training frames. Returns
+    (params, loss history (steps,)); FitError on non-finite training frames (named)."""
     x, y = training_set(data)
     k_init, k_fit = jax.random.split(key)
     init = rg.init_strip_cnn if data.rig == "strip" else rg.init_finger_mlp
@@ -124,7 +157,10 @@ def fit_E_sweeps(est: ch.Estimator, data: RigData, E0: float, iters: int = 6, n_
     """Stage 2 (finger): Gauss-Newton on log E of the forward markers at the measured sweep
     pressures against the camera markers. Returns E [Pa], the marker RMS [m] per iteration."""
     f = data.frames["sweep"]
+    # every pressure: the frame choice depends on them (a NaN hides in p.max())
+    _require_finite("fit_E_sweeps", "sweep", np.arange(len(f.pressure)), f.pressure)
     idx = sweep_frames(data, n_frames)
+    _require_finite("fit_E_sweeps", "sweep", idx, f.markers[idx])
     logE = float(np.log(E0))
     u = [None] * len(idx)
     hist = []
@@ -138,6 +174,10 @@ def fit_E_sweeps(est: ch.Estimator, data: RigData, E0: float, iters: int = 6, n_
             u[j] = u_new
             r.append(np.asarray(m - f.markers[k]).ravel())
             J.append(np.asarray(dm).ravel())
+        bad = rg.nonfinite_samples(r, J)  # the inputs are finite: a forward solve failed
+        if len(bad):
+            raise FitError(f"fit_E_sweeps: non-finite forward markers at E = {np.exp(logE):.6g} Pa in session "
+                           f"'sweep' at frames {rg.listed(idx[bad])}")
         r, J = np.concatenate(r), np.concatenate(J)
         hist.append(float(np.sqrt(np.mean(r ** 2))))
         step = -float(J @ r / (J @ J))
@@ -154,27 +194,43 @@ def contact_frames(frames: Frames, stride: int = 1) -> np.ndarray:
     return np.flatnonzero(frames.force > CONTACT_N)[::stride]
 
 
-def fit_scale(est: ch.Estimator, mp: ch.ModelParams, targets, frames: Frames, idx) -> float:
-    """Stage 3: s* minimising the force error, from the estimate at scale 1 (force ∝ s)."""
+def fit_scale(est: ch.Estimator, mp: ch.ModelParams, targets, frames: Frames, idx, session: str = "val") -> float:
+    """Stage 3: s* minimising the force error, from the estimate at scale 1 (force ∝ s).
+
+    targets (n, m) shape targets of the frames idx (n,) of `frames` (session `session`, for
+    messages); frames whose estimate is not CONVERGED are left out. FitError, naming the frames,
+    on non-finite targets or measured forces, or when no frame gives a force."""
+    _require_finite("fit_scale", session, idx, targets, frames.force[idx])
     mp1 = mp._replace(log_scale=jnp.asarray(0.0))
     F_hat, _, status = ch.estimate_frames(est, mp1, targets, frames.pressure[idx],
                                           np.array(frames.pads)[frames.pad[idx]], progress=True)
-    ok = status == 0
+    ok = status == inv.Status.CONVERGED
     F = frames.force[idx]
-    return float(np.sum(F_hat[ok] * F[ok]) / np.sum(F_hat[ok] ** 2))
+    s = float(np.sum(F_hat[ok] * F[ok]) / np.sum(F_hat[ok] ** 2)) if ok.any() else np.nan
+    if not (np.isfinite(s) and s > 0):
+        raise FitError(f"fit_scale: no positive scale from session {session!r}: {int(ok.sum())} of {len(idx)} "
+                       f"frames estimated; failed frames {rg.listed(np.asarray(idx)[~ok])} "
+                       f"(status {sorted(set(_status_names(status[~ok])))})")
+    return s
 
 
 # ---------------------------------------------------------------- the joint fit
 
 
 def _atomic_write_bytes(path: Path, data: bytes) -> None:
+    """Write data to path atomically (a temporary file beside it, fsynced, then renamed over
+    it): a reader, or a resume after a kill, sees the old file or the new one, never half."""
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-    with os.fdopen(fd, "wb") as fh:
-        fh.write(data)
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
 
 
 def write_json(path, obj) -> None:
@@ -201,14 +257,24 @@ def _optimizer(opts: JointOptions):
 
 
 def joint_loss_terms(theta, est: ch.Estimator, data: RigData, batch: dict, key, warm: dict):
-    """Loss terms (dict of scalars, dimensionless) of one minibatch; warm: per-frame previous
-    EstimateResults (warm starts, updated in place)."""
+    """Loss terms of one minibatch and the chain frames left out of them.
+
+    batch: {"regressor": (x, y) training samples, "sweep": sweep frame indices or None,
+    "chain": validation frame indices through the full chain}; key: dropout key (None: the
+    deterministic evaluation loss); warm: per-frame previous EstimateResults (warm starts,
+    updated in place).
+    Returns (terms, failed): terms a dict of dimensionless scalars (the loss is their sum);
+    failed {frame: status} of the chain frames whose estimate is not Status.CONVERGED
+    (POOR_FIT included). Those are left out of the chain terms -- the mean is over the others,
+    never with them: a failed estimate's force and markers are not an estimate (a NaN target
+    gives the starting actuation, lam = [p, 0]). FitError naming the frames when every chain
+    frame fails (no chain term is left to fit)."""
     reg = theta["regressor"]
     mp = theta["model"]
     x_tr, y_tr = batch["regressor"]
     # dropout in training (key given); key None: the deterministic evaluation loss
     terms = {"regressor": rg.mse_loss(reg, x_tr, y_tr, key, key is not None)}
-    if batch["sweep"] is not None:
+    if batch["sweep"] is not None and len(batch["sweep"]):
         f = data.frames["sweep"]
         errs = []
         for k in batch["sweep"]:
@@ -217,23 +283,31 @@ def joint_loss_terms(theta, est: ch.Estimator, data: RigData, batch: dict, key, 
         terms["sweep_markers"] = jnp.mean(jnp.stack(errs))
     session = "val"
     f = data.frames[session]
-    m_err, f_err = [], []
+    m_err, f_err, failed = [], [], {}
     for k in batch["chain"]:
         row = int(np.searchsorted(data.valid[session], k))
         target = rg.apply(reg, jnp.asarray(data.X[session][row: row + 1]))[0]
         pad = None if data.rig == "strip" else float(np.array(f.pads)[f.pad[k]])
         force, markers, res = ch.chain_frame(est, mp, target, f.pressure[k], pad, previous=warm.get(k))
+        # the status is concrete here: the estimate runs on stop_gradient inputs
+        if int(res.status) != inv.Status.CONVERGED:
+            failed[int(k)] = int(res.status)
+            warm.pop(k, None)  # a failed estimate is no warm start
+            continue
         warm[k] = res
         # relative to each marker's distance from the base, in %: the scoring metric's weighting
         dist = np.linalg.norm(f.markers[k] - base_point(data.rig), axis=-1)
         m_err.append(jnp.mean(jnp.sum((markers - f.markers[k]) ** 2, -1) / (0.01 * dist) ** 2))
         if data.rig == "finger":
             f_err.append(((force - f.force[k]) / FORCE_SCALE) ** 2)
+    if len(batch["chain"]) and len(failed) == len(batch["chain"]):
+        raise FitError(f"joint loss: no chain frame estimated: session {session!r}, frames {list(failed)} "
+                       f"(status {_status_names(failed.values())})")
     if m_err:
         terms["chain_markers"] = jnp.mean(jnp.stack(m_err))
     if f_err:
         terms["chain_force"] = jnp.mean(jnp.stack(f_err))
-    return terms
+    return terms, failed
 
 
 SELECT_BLOCK_S = 2.0  # [s] the validation session alternates fit / selection blocks of this length
@@ -266,21 +340,37 @@ def selection_frames(data: RigData, n: int) -> np.ndarray:
     return _evenly(validation_split(data)[1], n)
 
 
+def frame_errors(rig: str, markers, cam_markers, F_hat, F, status):
+    """Per-frame errors of estimates: the one scoring policy of the selection score and the
+    experiment's test scores.
+
+    markers, cam_markers: (n, k, 2) estimated and camera markers [m]; F_hat, F: (n,) estimated
+    and measured contact force [N] (finger; ignored on the strip); status: (n,) estimate status.
+    Returns (marker_pct (n, k): |estimated - camera| / that marker's distance to the base [%];
+    force_pct (n,): |F_hat - F| / FORCE_RANGE [%], NaN on the strip).
+    A frame whose status is not Status.CONVERGED (failed, or POOR_FIT: no shape the actuators
+    can make fits its target) counts as FAILED_PCT in both, rather than being dropped: dropping
+    it would score a fit that fails the hard frames better than one that estimates them."""
+    ok = np.asarray(status) == inv.Status.CONVERGED
+    dist = np.linalg.norm(cam_markers - base_point(rig), axis=-1)
+    marker_pct = np.where(ok[:, None], 100 * np.linalg.norm(markers - cam_markers, axis=-1) / dist, FAILED_PCT)
+    force_pct = np.full(len(ok), np.nan)
+    if rig == "finger":
+        force_pct = np.where(ok, 100 * np.abs(np.asarray(F_hat) - F) / FORCE_RANGE, FAILED_PCT)
+    return marker_pct, force_pct
+
+
 def selection_score(theta, est: ch.Estimator, data: RigData, idx) -> float:
     """The scoring metric on validation frames idx that the joint loss never sees: mean
     relative marker error [% of each marker's distance to the base], plus for the finger the
-    mean absolute force error [% of 5 N]; frames that do not converge count as 100 %."""
+    mean absolute force error [% of 5 N]; failed frames count as 100 % (`frame_errors`)."""
     f = data.frames["val"]
     rows = np.searchsorted(data.valid["val"], idx)
     targets = regressor_targets(theta["regressor"], data, "val")[rows]
     pad_x = np.array(f.pads)[f.pad[idx]] if f.pads else np.zeros(len(idx))
     F_hat, markers, status = ch.estimate_frames(est, theta["model"], targets, f.pressure[idx], pad_x)
-    ok = status == 0
-    dist = np.linalg.norm(f.markers[idx] - base_point(data.rig), axis=-1)
-    rel = np.linalg.norm(markers - f.markers[idx], axis=-1) / dist
-    per_frame = np.where(ok, 100 * rel.mean(axis=1), 100.0)
-    if data.rig == "finger":
-        per_frame = per_frame + np.where(ok, 100 * np.abs(F_hat - f.force[idx]) / FORCE_RANGE, 100.0)
+    marker_pct, force_pct = frame_errors(data.rig, markers, f.markers[idx], F_hat, f.force[idx], status)
+    per_frame = marker_pct.mean(axis=1) + (force_pct if data.rig == "finger" else 0.0)
     return float(per_frame.mean())
 
 
@@ -297,21 +387,180 @@ def _batch(data: RigData, opts: JointOptions, key, step: int, train_xy, chain) -
     rng = np.random.default_rng(np.asarray(jax.random.key_data(jax.random.fold_in(key, step))).astype(np.uint32))
     x, y = train_xy
     i = rng.choice(len(x), min(opts.n_regressor, len(x)), replace=False)
-    sweep = rng.choice(sweep_frames(data, 24), opts.n_sweep, replace=False) if "sweep" in data.frames else None
+    sweep = (rng.choice(sweep_frames(data, 24), opts.n_sweep, replace=False)
+             if "sweep" in data.frames and opts.n_sweep else None)
     return {"regressor": (jnp.asarray(x[i]), jnp.asarray(y[i])), "sweep": sweep, "chain": chain}
 
 
-def _fingerprint(theta0, opts: JointOptions) -> str:
-    """Identifies the fit a checkpoint belongs to (start point and options)."""
-    import hashlib
-    flat = np.asarray(jax.flatten_util.ravel_pytree(theta0)[0], np.float64)
-    return hashlib.sha256(flat.tobytes() + repr(opts).encode()).hexdigest()
+# ---------------------------------------------------------------- checkpoints
+
+CHECKPOINT_FORMAT = "calibration.identify.joint_fit/2"
+_META, _SHA = "__meta__", "__sha256__"  # the npz entries of the JSON metadata and the checksum
+START_TOL = 1e-6  # a resumed fit's start may differ by this much (relative) from the checkpoint's
+
+
+class CheckpointError(ValueError):
+    """A checkpoint that is not resumed: unreadable, truncated, corrupt, not data-only, or of
+    another fit. The message names the file."""
+
+
+def _checksum(meta_json: str, arrays: dict) -> str:
+    """sha256 over the metadata and every array's name, dtype, shape and bytes."""
+    h = hashlib.sha256(meta_json.encode())
+    for name in sorted(arrays):
+        a = np.ascontiguousarray(arrays[name])
+        h.update(f"{name}:{a.dtype.str}:{a.shape}".encode())
+        h.update(a.tobytes())
+    return h.hexdigest()
+
+
+def write_checkpoint(path, meta: dict, arrays: dict) -> None:
+    """Write a checkpoint atomically: one .npz of plain numeric arrays (nothing pickled) with
+    the JSON-able `meta` and a sha256 over both (`read_checkpoint` checks it)."""
+    meta_json = json.dumps({"format": CHECKPOINT_FORMAT, **meta})
+    arrays = {k: np.asarray(v) for k, v in arrays.items()}
+    buf = io.BytesIO()
+    np.savez(buf, **arrays, **{_META: np.array(meta_json), _SHA: np.array(_checksum(meta_json, arrays))})
+    _atomic_write_bytes(Path(path), buf.getvalue())
+
+
+def read_checkpoint(path) -> tuple[dict, dict]:
+    """(meta, arrays) of a checkpoint written by `write_checkpoint`, verified. Never unpickles
+    (allow_pickle=False: a crafted file cannot run code); CheckpointError naming the file when
+    it is unreadable or truncated, not this format, or fails its checksum (a flipped bit)."""
+    path = Path(path)
+
+    def refuse(why):
+        return CheckpointError(f"{path}: {why}; remove it to start afresh")
+
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            contents = {k: z[k] for k in z.files}
+    except Exception as e:  # zip, CRC, header, pickle, EOF ... errors: whatever it is, the file is unusable
+        raise refuse(f"unreadable checkpoint ({type(e).__name__}: {e})") from e
+    meta_json, sha = contents.pop(_META, None), contents.pop(_SHA, None)
+    if meta_json is None or sha is None:
+        raise refuse("not a joint-fit checkpoint (no metadata or checksum)")
+    meta_json = str(meta_json)
+    if _checksum(meta_json, contents) != str(sha):
+        raise refuse("checksum mismatch: the file is corrupt or was edited")
+    meta = json.loads(meta_json)
+    if meta.get("format") != CHECKPOINT_FORMAT:
+        raise refuse(f"format {meta.get('format')!r}, expected {CHECKPOINT_FORMAT!r}")
+    return meta, contents
+
+
+def data_digest(data: RigData) -> str:
+    """sha256 of everything a fit reads of the data: the rig and, per session, its frames,
+    shape vectors, regressor inputs and valid frames -- bit for bit (loading a recording runs
+    no iterative solve: the same files give the same bytes in every process)."""
+    h = hashlib.sha256(data.rig.encode())
+    for s in sorted(data.frames):
+        f = data.frames[s]
+        for name, a in [*zip(f._fields, f), ("Y", data.Y[s]), ("X", data.X[s]), ("valid", data.valid[s])]:
+            a = np.ascontiguousarray(a)
+            h.update(f"{s}/{name}:{a.dtype.str}:{a.shape}".encode())
+            h.update(a.tobytes())
+    return h.hexdigest()
+
+
+def _split_start(theta0) -> dict:
+    """The start as two flat float64 vectors: "model" (log E, log s: differences are relative
+    changes of E and s) and "rest" (the regressor and any other entry)."""
+    flat = lambda t: np.asarray(jax.flatten_util.ravel_pytree(t)[0], np.float64).ravel()
+    return {"model": flat(theta0["model"]), "rest": flat({k: v for k, v in theta0.items() if k != "model"})}
+
+
+def _start_deviation(saved: dict, theta0) -> float:
+    """Largest relative difference between a checkpoint's start and theta0: |d log E|, |d log s|,
+    and the other entries' |difference| / their largest magnitude (inf: other sizes)."""
+    now, dev = _split_start(theta0), 0.0
+    for part, b in now.items():
+        a = saved.get(f"start/{part}")
+        if a is None or a.shape != b.shape:
+            return np.inf
+        scale = 1.0 if part == "model" else max(float(np.max(np.abs(b), initial=0.0)), 1e-300)
+        dev = max(dev, float(np.max(np.abs(a - b), initial=0.0)) / scale)
+    return dev
+
+
+def _all_finite(tree) -> bool:
+    return all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree_util.tree_leaves(tree))
+
+
+def _tree_arrays(prefix: str, tree) -> dict:
+    return {f"{prefix}/{i}": np.asarray(leaf) for i, leaf in enumerate(jax.tree_util.tree_leaves(tree))}
+
+
+def _tree_from(arrays: dict, prefix: str, template, path: Path):
+    """The pytree `template`'s structure filled with arrays[prefix/i]; CheckpointError if a leaf
+    is missing or its shape or dtype is not the template's (another model or regressor)."""
+    leaves, treedef = jax.tree_util.tree_flatten(template)
+    out = []
+    for i, t in enumerate(leaves):
+        a = arrays.get(f"{prefix}/{i}")
+        t = np.asarray(t)
+        if a is None or a.shape != t.shape or a.dtype != t.dtype:
+            got = "missing" if a is None else f"{a.dtype}{a.shape}"
+            raise CheckpointError(f"{path}: {prefix} entry {i} is {got}, this fit's is {t.dtype}{t.shape}; "
+                                  "remove it to start afresh")
+        out.append(jnp.asarray(a))
+    return jax.tree_util.tree_unflatten(treedef, out)
+
+
+def _fit_identity(data: RigData, opts: JointOptions, key) -> dict:
+    """What must match exactly for a checkpoint to be resumed: the data, the options and the
+    PRNG key (the start is compared with a tolerance: `_start_deviation`)."""
+    return {"data": data_digest(data), "options": dataclasses.asdict(opts),
+            "key": np.asarray(jax.random.key_data(key)).ravel().tolist()}
+
+
+def check_checkpoint(path, data: RigData, opts: JointOptions, key) -> tuple[dict, dict]:
+    """(meta, arrays) of the checkpoint at path if it is intact (`read_checkpoint`) and of a
+    joint fit of these data, options and PRNG key -- checkable before the staged fit that gives
+    the start (`joint_fit` checks the start when it resumes); else CheckpointError naming the file."""
+    meta, arrays = read_checkpoint(path)
+    saved, identity = meta.get("fit", {}), _fit_identity(data, opts, key)
+    for field in ("data", "options", "key"):
+        if saved.get(field) != identity[field]:
+            raise CheckpointError(f"{path}: checkpoint of a different fit (its {field} differ); "
+                                  "remove it to start afresh")
+    return meta, arrays
+
+
+def _resume(path: Path, data: RigData, opts: JointOptions, key, theta0, state0):
+    """(step, theta, state, history, best) from the checkpoint at path, refused with a
+    CheckpointError naming the file when it is corrupt or belongs to another fit."""
+    meta, arrays = check_checkpoint(path, data, opts, key)
+    dev = _start_deviation(arrays, theta0)
+    if not dev <= START_TOL:
+        raise CheckpointError(f"{path}: checkpoint of a different fit (its start differs by {dev:.3g}, "
+                              f"relative; tolerance {START_TOL:g}); remove it to start afresh")
+    theta = _tree_from(arrays, "theta", theta0, path)
+    if not _all_finite(theta):
+        raise CheckpointError(f"{path}: non-finite values in theta; remove it to start afresh")
+    b = meta["best"]
+    best = None if b is None else (b["score"], b["step"], _tree_from(arrays, "best", theta0, path))
+    return meta["step"], theta, _tree_from(arrays, "state", state0, path), meta["history"], best
+
+
+def _save(path: Path, identity: dict, theta0, step: int, theta, state, history: dict, best) -> None:
+    arrays = {f"start/{k}": v for k, v in _split_start(theta0).items()}
+    arrays |= _tree_arrays("theta", theta) | _tree_arrays("state", state)
+    if best is not None:
+        arrays |= _tree_arrays("best", best[2])
+    write_checkpoint(path, {"fit": identity, "step": step, "history": history,
+                            "best": None if best is None else {"score": best[0], "step": best[1]}}, arrays)
+
+
+# ---------------------------------------------------------------- the joint loop
 
 
 def joint_fit(theta0: dict, est: ch.Estimator, data: RigData, opts: JointOptions, key,
               checkpoint: Path | None = None, progress: bool = True, stop_after: int | None = None):
     """The joint loop (see module docstring); returns (theta, history): history["steps"] the
-    loss terms of every step, history["selection"] the selection scores [%] by step and
+    loss terms of every step (and "chain_failed": how many of its chain frames were left out,
+    status not CONVERGED), history["selection"] the selection scores [%] by step and
     history["chosen_step"] the step whose theta is returned.
 
     The chain frames come from the validation session's fit blocks; at step 0 (the start,
@@ -320,32 +569,39 @@ def joint_fit(theta0: dict, est: ch.Estimator, data: RigData, opts: JointOptions
     best scored one -- so the joint fit cannot return something worse on held-out validation
     data than what it started from. With no selection frames the last theta is returned.
 
-    checkpoint: file holding the loop's state, rewritten atomically every
-    opts.checkpoint_every steps; an existing one is resumed (it must belong to the same start
-    and options). stop_after: stop (as if killed) after this many steps of this call -- for
-    testing the resume."""
+    checkpoint: file holding the loop's state (`write_checkpoint`), rewritten atomically every
+    opts.checkpoint_every steps. An existing one is checked before any work and resumed, in
+    this process or another, if it belongs to the same fit: the same data, options and key,
+    and a start within START_TOL (the staged E comes from sparse solves that differ between
+    processes in the ~10th digit); otherwise CheckpointError naming the file. stop_after: stop
+    (as if killed) after this many steps of this call -- for testing the resume.
+    FitError, naming the frames, on non-finite inputs or losses (before the theta update)."""
     from tqdm import tqdm
 
     opt = _optimizer(opts)
-    fingerprint = _fingerprint(theta0, opts)
+    identity = _fit_identity(data, opts, key)
     theta, state, start = theta0, opt.init(theta0), 0
     history = {"steps": [], "selection": [], "chosen_step": None}
-    select_idx = selection_frames(data, opts.n_select)
     best = None  # (score, step, theta)
     if checkpoint is not None and Path(checkpoint).exists():
-        saved = pickle.loads(Path(checkpoint).read_bytes())
-        if not isinstance(saved, dict) or saved.get("fingerprint") != fingerprint:
-            raise ValueError(f"{checkpoint}: checkpoint of a different fit (start point or options differ); "
-                             "remove it to start afresh")
-        start, theta, state, history, best = (saved[k] for k in ("step", "theta", "state", "history", "best"))
+        start, theta, state, history, best = _resume(Path(checkpoint), data, opts, key, theta0, state)
+    select_idx = selection_frames(data, opts.n_select)
     warm: dict = {}
     chain = chain_frames(data, opts.n_chain)
+    train_xy = training_set(data)  # FitError on non-finite training frames
+    val = data.frames["val"]
+    _require_finite("joint fit (chain frames)", "val", chain, val.markers[chain], val.force[chain])
+    if "sweep" in data.frames and opts.n_sweep:
+        sw = data.frames["sweep"]
+        _require_finite("joint fit", "sweep", np.arange(len(sw.pressure)), sw.pressure)
+        cand = sweep_frames(data, 24)
+        _require_finite("joint fit", "sweep", cand, sw.markers[cand])
 
     def total(th, batch, k):
         if not opts.fit_model:
             th = {**th, "model": jax.lax.stop_gradient(th["model"])}
-        terms = joint_loss_terms(th, est, data, batch, k, warm)
-        return sum(terms.values()), terms
+        terms, failed = joint_loss_terms(th, est, data, batch, k, warm)
+        return sum(terms.values()), (terms, failed)
 
     def consider(step, th):
         nonlocal best
@@ -358,14 +614,23 @@ def joint_fit(theta0: dict, est: ch.Estimator, data: RigData, opts: JointOptions
     if start == 0:
         consider(0, theta)
     done = 0
-    train_xy = training_set(data)
     bar = tqdm(range(start, opts.steps), desc=f"joint {data.rig}", unit="step", disable=not progress)
     for step in bar:
         batch = _batch(data, opts, key, step, train_xy, chain)
-        (loss, terms), g = jax.value_and_grad(total, has_aux=True)(theta, batch, jax.random.fold_in(key, 10_000 + step))
+        (loss, (terms, failed)), g = jax.value_and_grad(total, has_aux=True)(
+            theta, batch, jax.random.fold_in(key, 10_000 + step))
+        if not (np.isfinite(float(loss)) and _all_finite(g)):
+            bad = [k for k, v in terms.items() if not np.isfinite(float(v))]
+            raise FitError(f"joint fit step {step}: non-finite loss or gradient (terms {bad or 'finite'}; "
+                           f"sweep frames {[] if batch['sweep'] is None else batch['sweep'].tolist()}, "
+                           f"val chain frames {np.asarray(chain).tolist()})")
+        if failed and progress:
+            tqdm.write(f"joint {data.rig} step {step}: {len(failed)} of {len(chain)} chain frames left out, "
+                       f"val frames {list(failed)} (status {_status_names(failed.values())})")
         updates, state = opt.update(g, state, theta)
         theta = optax.apply_updates(theta, updates)
-        history["steps"].append({k: float(v) for k, v in terms.items()} | {"total": float(loss)})
+        history["steps"].append({k: float(v) for k, v in terms.items()}
+                                | {"total": float(loss), "chain_failed": len(failed)})
         done += 1
         last = step + 1 == opts.steps
         killed = stop_after is not None and done >= stop_after
@@ -373,9 +638,7 @@ def joint_fit(theta0: dict, est: ch.Estimator, data: RigData, opts: JointOptions
             consider(step + 1, theta)
         bar.set_postfix(loss=f"{float(loss):.3g}", best=f"{best[0]:.3g}@{best[1]}" if best else "-")
         if checkpoint is not None and ((step + 1) % opts.checkpoint_every == 0 or last or killed):
-            _atomic_write_bytes(Path(checkpoint), pickle.dumps({
-                "fingerprint": fingerprint, "step": step + 1, "theta": jax.device_get(theta),
-                "state": jax.device_get(state), "history": history, "best": best}))
+            _save(Path(checkpoint), identity, theta0, step + 1, theta, state, history, best)
         if killed:
             break
     if best is not None and start + done >= opts.steps:

@@ -40,7 +40,7 @@ import optax
 __all__ = [
     "FINGER_DROPOUT", "STRIP_DROPOUT", "Conv", "Dense", "FingerMLP", "Normalisation", "StripCNN",
     "apply", "fit", "fit_normalisation", "identity_normalisation", "init_finger_mlp", "init_strip_cnn",
-    "mse_loss", "windows",
+    "listed", "mse_loss", "nonfinite_samples", "windows",
 ]
 
 STRIP_DROPOUT = 0.5  # after the conv layer (the paper's)
@@ -106,11 +106,30 @@ def fit_normalisation(x, y) -> Normalisation:
     share one unit. Data side, run once: not traceable (checks the values).
     """
     x, y = jnp.asarray(x), jnp.asarray(y)
-    if not bool(jnp.all(x > 0)):
-        raise ValueError("fit_normalisation: resistances must be > 0 (log features)")
     if y.ndim != 2 or y.shape[0] < 2:
         raise ValueError(f"fit_normalisation: y must be (n >= 2, n_out), got {y.shape}")
+    bad = nonfinite_samples(x, y)
+    if len(bad):
+        raise ValueError(f"fit_normalisation: non-finite resistances or targets in samples {listed(bad)}")
+    if not bool(jnp.all(x > 0)):
+        bad = np.flatnonzero(~np.all(np.asarray(x).reshape(len(x), -1) > 0, axis=1))
+        raise ValueError(f"fit_normalisation: resistances must be > 0 (log features); samples {listed(bad)}")
     return _moments(x, y)
+
+
+def nonfinite_samples(*arrays) -> np.ndarray:
+    """Indices of the samples (rows, axis 0) where any of `arrays` (each (n, ...)) is NaN or inf."""
+    bad = np.zeros(len(arrays[0]), bool)
+    for a in arrays:
+        a = np.asarray(a, float)
+        bad |= ~np.isfinite(a).all(axis=tuple(range(1, a.ndim)))
+    return np.flatnonzero(bad)
+
+
+def listed(idx, limit: int = 10) -> str:
+    """Indices for an error message: all of them, or the first `limit` and how many in all."""
+    idx = [int(i) for i in idx]
+    return str(idx) if len(idx) <= limit else f"{str(idx[:limit])[:-1]}, ...] ({len(idx)} in all)"
 
 
 @jax.jit
@@ -276,6 +295,8 @@ def fit(params: StripCNN | FingerMLP, x, y, steps: int, lr: float, batch: int, k
     x (n, ...) [ohm], y (n, n_out) SI; steps, lr (adam's step size), batch <= n.
     Returns the trained params and the loss history (steps,): each step's minibatch training loss
     (with dropout) in normalised units, as `mse_loss`.
+    Raises ValueError, never returns NaN weights: on non-finite samples (before training, naming
+    them) and on a non-finite training loss (the step size diverged; naming the first step).
     """
     x, y = jnp.asarray(x), jnp.asarray(y)
     n = x.shape[0]
@@ -283,6 +304,9 @@ def fit(params: StripCNN | FingerMLP, x, y, steps: int, lr: float, batch: int, k
         raise ValueError(f"fit: x and y have {n} and {y.shape[0]} samples")
     if not 1 <= batch <= n:
         raise ValueError(f"fit: batch must be in 1..{n}, got {batch}")
+    bad = nonfinite_samples(x, y)
+    if len(bad):
+        raise ValueError(f"fit: non-finite features or targets in samples {listed(bad)}")
     k_perm, k_drop = jax.random.split(key)
     opt_state = optax.adam(lr).init(params)
     losses, every = [], max(1, steps // 10)
@@ -292,6 +316,10 @@ def fit(params: StripCNN | FingerMLP, x, y, steps: int, lr: float, batch: int, k
         if progress and (i % every == 0 or i == steps - 1):
             print(f"fit: step {i + 1}/{steps}  loss {float(loss):.4g}", flush=True)
     history = np.asarray(jnp.stack(losses)) if losses else np.empty(0)
+    bad = np.flatnonzero(~np.isfinite(history))
+    if len(bad):  # the data are finite (checked above): adam diverged
+        raise ValueError(f"fit: non-finite training loss from step {bad[0] + 1} of {steps} (finite data: "
+                         f"the step size lr = {lr:g} diverges)")
     return params, history
 
 

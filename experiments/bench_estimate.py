@@ -72,7 +72,8 @@ def _profile(model, spec, params, u):
     S = jax.jit(lambda k, b: linsolve.solve(model.static, k, b))
     Wf = jax.jit(lambda u: inv.effector_response(model, spec, params, u)[1])
     d, W, _ = inv._response_jit(model, spec, params, u)
-    P, q = inv.qp_objective_terms(spec, W, jnp.zeros_like(d), inv.actuation_of(model, spec, params))
+    P, q = inv.qp_objective_terms(spec, W, jnp.zeros_like(d), inv.actuation_of(model, spec, params),
+                                  inv.regulariser_weights(spec, params))
     lb, ub = jnp.asarray(spec.lower), jnp.asarray(spec.upper)
     k = K(u)
     return dict(tangent_ms=round(ms(lambda: K(u).block_until_ready()), 2),

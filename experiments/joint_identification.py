@@ -9,11 +9,14 @@ forces), then the joint fit from it. Scoring is a separate step: on the test ses
 the force, compared with the camera and the force-torque sensor; the finger's camera-based force
 uses the nominal shape vector from the camera instead of the regressor. Only the scoring step
 opens truth.json, for the twin's modulus. Writes results/identification.json (atomically),
-figures in results/, and a checkpoint per joint fit (a killed run resumes).
+figures in results/, and a checkpoint per joint fit (results/joint_<rig>_ckpt.npz: a killed run
+resumes; a corrupt one, or one of other data or options, is refused before any fitting).
 
 Definitions (issue 5): position error = |estimated - camera marker| / (that marker's distance
 to the base reference point), averaged over test frames [%]; force error = mean |F_hat - F|
-over frames in contact (F > 0.05 N) / 5 N [%].
+over frames in contact (F > 0.05 N) / 5 N [%]. A frame whose estimate is not CONVERGED
+(POOR_FIT included) counts as 100 % in both, as in the selection score (one policy,
+`identify.frame_errors`); "converged" gives how many frames did.
 """
 from __future__ import annotations
 
@@ -25,45 +28,38 @@ from pathlib import Path
 import jax
 import numpy as np
 
-def position_errors(est_markers, cam_markers, base):
-    """Per-marker mean relative error [%] over frames: (n, k, 2) estimated and camera [m]."""
-    err = np.linalg.norm(est_markers - cam_markers, axis=-1)
-    dist = np.linalg.norm(cam_markers - base, axis=-1)
-    return 100 * np.mean(err / dist, axis=0)
-
-
-def force_error(F_hat, F):
-    from calibration.identify import CONTACT_N, FORCE_RANGE
-    c = F > CONTACT_N
-    return float(100 * np.mean(np.abs(F_hat[c] - F[c])) / FORCE_RANGE)
-
-
 def score(rig, est, mp, reg, data, stride, with_camera):
     """Scores of one fitted model on the test session (see module docstring)."""
     from calibration import chain as ch
     from calibration import identify as idf
-    from calibration.frames import base_point
+    from fem_jax.inverse import Status
 
     f = data.frames["test"]
     idx = data.valid["test"][::stride]
     rows = np.searchsorted(data.valid["test"], idx)
     targets = idf.regressor_targets(reg, data, "test")[rows]
     pad_x = np.array(f.pads)[f.pad[idx]] if f.pads else np.zeros(len(idx))
+    F, contact = f.force[idx], f.force[idx] > idf.CONTACT_N
     F_hat, markers, status = ch.estimate_frames(est, mp, targets, f.pressure[idx], pad_x, progress=True)
-    ok = status == 0
-    pe = position_errors(markers[ok], f.markers[idx][ok], base_point(rig))
-    out = {"frames": int(len(idx)), "converged": int(ok.sum()), "position_err_pct": pe.tolist(),
-           "t": f.t[idx].tolist(), "markers_est": markers.tolist()}
+    marker_pct, force_pct = idf.frame_errors(rig, markers, f.markers[idx], F_hat, F, status)
+    out = {"frames": int(len(idx)), "converged": int(np.sum(status == Status.CONVERGED)),
+           "position_err_pct": marker_pct.mean(axis=0).tolist(), "t": f.t[idx].tolist(),
+           "markers_est": markers.tolist()}
     if rig == "finger":
-        out["force_err_sensor_pct"] = force_error(F_hat[ok], f.force[idx][ok])
+        out["force_err_sensor_pct"] = float(force_pct[contact].mean())
         out["force_sensor"] = F_hat.tolist()
-        out["force_measured"] = f.force[idx].tolist()
+        out["force_measured"] = F.tolist()
         if with_camera:
-            F_cam, _, st = ch.estimate_frames(est, mp, data.Y["test"][idx], f.pressure[idx], pad_x, progress=True)
-            okc = st == 0
-            out["force_err_camera_pct"] = force_error(F_cam[okc], f.force[idx][okc])
+            F_cam, m_cam, st = ch.estimate_frames(est, mp, data.Y["test"][idx], f.pressure[idx], pad_x, progress=True)
+            force_cam_pct = idf.frame_errors(rig, m_cam, f.markers[idx], F_cam, F, st)[1]
+            out["force_err_camera_pct"] = float(force_cam_pct[contact].mean())
+            out["converged_camera"] = int(np.sum(st == Status.CONVERGED))
             out["force_camera"] = F_cam.tolist()
     return out
+
+
+def checkpoint_path(out_dir: Path, rig: str) -> Path:
+    return out_dir / f"joint_{rig}_ckpt.npz"
 
 
 # per rig: the strip has no frames with known load points (hand pushes only), so its joint
@@ -82,6 +78,9 @@ def run_rig(rig, data_dir, out_dir, stride, steps, key):
     from fem_jax import devices as dv
 
     data = idf.prepare(data_dir / f"{rig}_realistic")
+    opts = idf.JointOptions(**(JOINT_OPTIONS[rig] | ({"steps": steps} if steps else {})))
+    if checkpoint_path(out_dir, rig).exists():  # one of other data or options fails now, not after the staged fit
+        idf.check_checkpoint(checkpoint_path(out_dir, rig), data, opts, key)
     est = ch.make_estimator(rig)
     reg, reg_hist = idf.fit_regressor(data, key)
     res = {"regressor_loss_final": float(np.mean(reg_hist[-50:]))}
@@ -98,9 +97,8 @@ def run_rig(rig, data_dir, out_dir, stride, steps, key):
         mp = ch.model_params(dv.STRIP_MATERIAL["E"], 1.0)  # not identified (E x scale invariance)
     staged = {"E": float(np.exp(mp.log_E)), "scale": float(np.exp(mp.log_scale)),
               "score": score(rig, est, mp, reg, data, stride, with_camera=True)}
-    opts = idf.JointOptions(**(JOINT_OPTIONS[rig] | ({"steps": steps} if steps else {})))
     theta, hist = idf.joint_fit({"model": mp, "regressor": reg}, est, data, opts, key,
-                                checkpoint=out_dir / f"joint_{rig}.ckpt")
+                                checkpoint=checkpoint_path(out_dir, rig))
     mpj = theta["model"]
     joint = {"E": float(np.exp(mpj.log_E)), "scale": float(np.exp(mpj.log_scale)), "history": hist,
              "score": score(rig, est, mpj, theta["regressor"], data, stride, with_camera=True)}
@@ -164,6 +162,9 @@ def main(argv=None):
     t0 = time.time()
     args.out.mkdir(parents=True, exist_ok=True)
     key = jax.random.PRNGKey(0)
+    for rig in ("strip", "finger"):  # a corrupt checkpoint fails now, not after the staged fits
+        if checkpoint_path(args.out, rig).exists():
+            idf.read_checkpoint(checkpoint_path(args.out, rig))
     rig_results, e_none = {}, None
     for rig in ("strip", "finger"):
         res, staged, joint, e = run_rig(rig, args.data, args.out, args.stride, args.steps, key)
@@ -198,6 +199,9 @@ def main(argv=None):
         "strip_E_note": "not identified: with no force data and gravity off, E and the force scale trade off exactly",
         "joint_chosen_step": {r: rig_results[r]["joint"]["history"]["chosen_step"] for r in ("strip", "finger")},
         "joint_selection_scores": {r: rig_results[r]["joint"]["history"]["selection"] for r in ("strip", "finger")},
+        # chain frames left out of the joint loss (estimate not CONVERGED), summed over steps
+        "joint_chain_frames_failed": {r: sum(s["chain_failed"] for s in rig_results[r]["joint"]["history"]["steps"])
+                                      for r in ("strip", "finger")},
         "wall_s": time.time() - t0,
     })
     idf.write_json(args.out / "identification.json", summary)

@@ -239,10 +239,20 @@ FINGER_MAX_FORCE = 8.0  # [N] bound on the arm's contact force (protocol peak 5 
 FINGER_MAX_PRESSURE = 2.2e3 * FINGER_PRESSURE_SCALE  # [Pa] above the 0-2 kPa sweeps (x scale)
 
 
+# The readouts' RMS noise per component, which decides when a converged estimate is a poor fit
+# (inverse.Status.POOR_FIT at 5x): the estimator's per-frame residual RMS with camera-derived
+# targets on the bundled test sessions is 0.3-0.65 mm (finger positions) and 3-7 mrad (strip
+# angles), model error included; these round it up. Calibration may replace them by
+# inverse.residual_noise of its own residuals.
+FINGER_READOUT_NOISE = 0.5e-3  # [m]
+STRIP_READOUT_NOISE = 0.01  # [rad]
+
+
 def finger_spec(model: Model, params: Params, pad: str = "x42mm", eps: float = 1e-8, **kw):
     """The finger's inverse problem: known chamber pressure (an equality each frame) and the
     unknown contact force at the known pad, 0..FINGER_MAX_FORCE, from the sensor points'
     bending-plane positions."""
+    kw.setdefault("noise", FINGER_READOUT_NOISE)
     return make_spec(model, params, ("pressure", pad), (True, False), (0.0, 0.0),
                      (FINGER_MAX_PRESSURE, FINGER_MAX_FORCE), "sensor", "positions", eps=eps, **kw)
 
@@ -263,6 +273,7 @@ def strip_spec(model: Model, params: Params, pads: tuple | None = None, f_max: f
     invisible combination)."""
     pads = tuple(pads or STRIP_WELL_POSED_PADS)
     n = len(pads)
+    kw.setdefault("noise", STRIP_READOUT_NOISE)
     return make_spec(model, params, pads, (False,) * n, (-f_max,) * n, (f_max,) * n, "sensor", "angles",
                      eps=eps, **kw)
 

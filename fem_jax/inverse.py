@@ -23,6 +23,7 @@ actuators are substituted: jittable and differentiable, for up to 8 unknown actu
 from __future__ import annotations
 
 import dataclasses
+import enum
 import itertools
 from dataclasses import dataclass
 from functools import partial
@@ -38,11 +39,37 @@ from .model import (Model, Params, effector_element_displacements, effector_posi
                     embedded_positions, full_displacement, residual, tangent_values)
 
 QP_BACKENDS = ("clarabel", "jax")
-# status codes of an estimate (EstimateResult.status)
-CONVERGED, MAX_ITERATIONS, QP_FAILED, EQUILIBRIUM_FAILED, BAD_INPUT = 0, 1, 2, 3, 4
-STATUS_NAMES = {CONVERGED: "converged", MAX_ITERATIONS: "max Gauss-Newton iterations",
-                QP_FAILED: "QP infeasible or failed", EQUILIBRIUM_FAILED: "equilibrium did not converge",
-                BAD_INPUT: "non-finite targets or known actuation out of range"}
+
+
+class Status(enum.IntEnum):
+    """Outcome of an estimate (EstimateResult.status). Only CONVERGED is an estimate; a
+    POOR_FIT frame converged to the best actuation the bounds allow, yet its effector
+    residual is far above the readout noise (an impossible target: a shape the actuators
+    cannot make, or a force beyond its bound) -- sitting on a bound alone is normal."""
+
+    CONVERGED = 0
+    MAX_ITERATIONS = 1
+    QP_FAILED = 2
+    EQUILIBRIUM_FAILED = 3
+    BAD_INPUT = 4
+    POOR_FIT = 5
+
+    @property
+    def message(self) -> str:
+        return _STATUS_MESSAGES[self]
+
+
+_STATUS_MESSAGES = {
+    Status.CONVERGED: "converged",
+    Status.MAX_ITERATIONS: "max Gauss-Newton iterations",
+    Status.QP_FAILED: "QP infeasible or failed",
+    Status.EQUILIBRIUM_FAILED: "equilibrium did not converge",
+    Status.BAD_INPUT: "non-finite targets or known actuation out of range",
+    Status.POOR_FIT: "converged, but the effector residual is far above the readout noise (impossible target)",
+}
+STATUS_NAMES = {int(s): s.message for s in Status}
+# the bare names, for callers that compare codes
+CONVERGED, MAX_ITERATIONS, QP_FAILED, EQUILIBRIUM_FAILED, BAD_INPUT, POOR_FIT = (int(s) for s in Status)
 
 
 @dataclass(frozen=True, eq=False)
@@ -54,7 +81,12 @@ class InverseSpec:
     lower, upper: bounds per actuator [Pa or N] (a known value outside them is bad input).
     effector: point set read by the sensor; readout: "angles" (bending-plane tangent angle
     [rad], strip) or "positions" (x and z of each point [m], finger).
-    eps: unit-free regularisation weight; S_diag: (n_act,) diag(W0^T W0) (from `make_spec`).
+    eps: unit-free regularisation weight; S_diag: (n_act,) diag(W0^T W0) (from `make_spec`) at
+    the reference material S_ref = (E [Pa], scale) it was computed at; the QP uses
+    `regulariser_weights`, which follows E and the scale as W does.
+    noise: the readout's noise, an RMS per component [rad or m] (the device's, or estimated from
+    residuals on data with `residual_noise`); a converged frame whose effector residual RMS
+    exceeds poor_fit_factor x noise is POOR_FIT.
     gn_rtol: converged when the predicted effector change of a step is below gn_rtol x
     (||target - rest readout|| + 1e-9); max_gn_iters; qp: backend name.
     """
@@ -67,6 +99,9 @@ class InverseSpec:
     readout: str
     eps: float
     S_diag: tuple
+    S_ref: tuple
+    noise: float
+    poor_fit_factor: float = 5.0
     gn_rtol: float = 1e-6
     max_gn_iters: int = 20
     qp: str = "clarabel"
@@ -140,10 +175,13 @@ def actuation_of(model: Model, spec: InverseSpec, params: Params) -> jax.Array:
 
 
 def make_spec(model: Model, params: Params, actuators, known, lower, upper, effector: str, readout_kind: str,
-              eps: float = 1e-6, **kw) -> InverseSpec:
+              *, noise: float, eps: float = 1e-6, **kw) -> InverseSpec:
     """InverseSpec with S = diag(W0^T W0) from the response at the undeformed state (params'
-    material; loads zeroed)."""
+    material; loads zeroed). noise: the readout's RMS noise per component [rad or m] (required:
+    it decides when a converged estimate is a POOR_FIT)."""
     n = len(actuators)
+    if not (np.isfinite(noise) and noise > 0):
+        raise ValueError(f"readout noise must be a positive RMS [rad or m], got {noise!r}")
     for name in actuators:
         if name != "pressure" and name not in model.static.pad_names:
             raise ValueError(f"actuator {name!r} is neither 'pressure' nor a pad of the model {model.static.pad_names}")
@@ -155,7 +193,8 @@ def make_spec(model: Model, params: Params, actuators, known, lower, upper, effe
     if effector not in model.effectors:
         raise ValueError(f"effector set {effector!r} not in the model's point sets {tuple(model.effectors)}")
     spec = InverseSpec(tuple(actuators), tuple(bool(k) for k in known), tuple(map(float, lower)),
-                       tuple(map(float, upper)), effector, readout_kind, float(eps), (1.0,) * n, **kw)
+                       tuple(map(float, upper)), effector, readout_kind, float(eps), (1.0,) * n,
+                       (float(params.E), float(params.scale)), float(noise), **kw)
     if sum(not k for k in spec.known) > 8 and spec.qp == "jax":
         raise ValueError("the 'jax' QP enumerates active sets: at most 8 unknown actuators")
     rest = fsolver.scale_loads(params, 0.0)
@@ -174,10 +213,22 @@ def _response_jit(model, spec, params, u):
 # ---------------------------------------------------------------- the QP
 
 
-def qp_objective_terms(spec: InverseSpec, W, e, lam):
+def regulariser_weights(spec: InverseSpec, params: Params) -> jax.Array:
+    """S (n_act,) of the regulariser eps lam^T diag(S) lam at params' material. Equilibria depend on
+    the pressure through p / E and on pad forces through f / (s E) (the strain energy is linear in
+    E, and the scale multiplies stiffness and pressure), so W's pressure column scales as 1 / E and
+    a pad's as 1 / (s E): S follows them, and the estimate in normalised loads is the same for
+    every E and s (exactly so, not only at the reference material)."""
+    E_ref, s_ref = spec.S_ref
+    pressure = np.array([a == "pressure" for a in spec.actuators])
+    ratio = jnp.where(pressure, E_ref / params.E, E_ref * s_ref / (params.E * params.scale))
+    return jnp.asarray(spec.S_diag) * ratio ** 2
+
+
+def qp_objective_terms(spec: InverseSpec, W, e, lam, S):
     """P (n, n), q (n,) of the step QP in the absolute actuation x:
-    1/2 ||e + W (x - lam)||^2 + 1/2 eps x^T S x = 1/2 x^T P x + q^T x + const."""
-    S = jnp.asarray(spec.S_diag)
+    1/2 ||e + W (x - lam)||^2 + 1/2 eps x^T diag(S) x = 1/2 x^T P x + q^T x + const
+    (S from `regulariser_weights`)."""
     P = W.T @ W + spec.eps * jnp.diag(S)
     q = W.T @ (e - W @ lam)
     return P, q
@@ -314,13 +365,14 @@ def chord_equilibrium(model: Model, params: Params, u: jax.Array, K: jax.Array,
     return u, rn <= tol
 
 
-def gauss_newton(spec: InverseSpec, target, known_values, x0, lam0, aux0, rest, equilibrate, response):
+def gauss_newton(spec: InverseSpec, S, target, known_values, x0, lam0, aux0, rest, equilibrate, response):
     """The estimator's Gauss-Newton QP iterations from (x0, lam0), for any discretisation.
 
     x is the discretisation's state (full: u (n_free,); reduced: q (r,)). equilibrate(lam, x,
     aux) -> (x_eq, converged) re-equilibrates from the predicted state x (aux: what the last
     response left, e.g. the factorised tangent); response(lam, x) -> (readout (m,), W (m, n_act),
-    X = dx/dlam (n, n_act), aux) at an equilibrium; rest: the readout (m,) at rest.
+    X = dx/dlam (n, n_act), aux) at an equilibrium; rest: the readout (m,) at rest; S (n_act,)
+    the regulariser's weights (`regulariser_weights`).
     Returns (x, lam, iterations, status, effector residual (m,))."""
     lb, ub = _bounds(spec, known_values)
     in_range = jnp.all(jnp.isfinite(target)) & jnp.all(jnp.isfinite(known_values)) & jnp.all(
@@ -333,7 +385,7 @@ def gauss_newton(spec: InverseSpec, target, known_values, x0, lam0, aux0, rest, 
         x_eq, converged = equilibrate(lam, x, aux)
         d, W, X, aux = response(lam, x_eq)
         e = d - target
-        P, q = qp_objective_terms(spec, W, e, lam)
+        P, q = qp_objective_terms(spec, W, e, lam, S)
         lam_qp, ok = solve_box_qp(P, q, lb, ub, spec.qp)
         lam_qp = jnp.where(np.array(spec.known), lb, lam_qp)  # equalities exactly (an interior point meets them to ~1e-12)
         step = jnp.linalg.norm(W @ (lam_qp - lam))
@@ -350,7 +402,22 @@ def gauss_newton(spec: InverseSpec, target, known_values, x0, lam0, aux0, rest, 
     init = (x0, jnp.clip(lam0, lb, ub), 0, jnp.where(in_range, -1, BAD_INPUT), jnp.full(rest.shape[0], jnp.nan), aux0)
     x, lam, k, status, e, _ = jax.lax.while_loop(lambda c: c[3] == -1, body, init)
     # the converged lam satisfies the QP's fixed point: its equilibrium x and residual e match
+    poor = jnp.sqrt(jnp.mean(e ** 2)) > spec.poor_fit_factor * spec.noise
+    status = jnp.where((status == CONVERGED) & poor, POOR_FIT, status)
     return x, lam, k, status, e
+
+
+def residual_noise(effector_residuals) -> float:
+    """The readout noise [rad or m] estimated from effector residuals (n_frames, m) of
+    converged estimates on data: the median of the per-frame RMS (robust to the few frames
+    that are poor fits themselves). Use it as an InverseSpec's `noise`."""
+    e = np.asarray(effector_residuals, float)
+    if e.ndim != 2 or not len(e):
+        raise ValueError(f"effector residuals must have shape (n_frames, m) with n_frames > 0, got {e.shape}")
+    e = e[np.all(np.isfinite(e), axis=1)]
+    if not len(e):
+        raise ValueError("no finite effector residual to estimate the readout noise from")
+    return float(np.median(np.sqrt(np.mean(e ** 2, axis=1))))
 
 
 @partial(jax.jit, static_argnums=(1,))
@@ -376,16 +443,28 @@ def estimate_jit(model: Model, spec: InverseSpec, params: Params, target, known_
     lam_start = jnp.clip(lam0, *_bounds(spec, known_values))
     K0 = tangent_values(model, u0, with_actuation(model, spec, params, lam_start))
     rest = readout(model, spec, jnp.zeros_like(model.nodes))
-    u, lam, k, status, e = gauss_newton(spec, target, known_values, u0, lam0, K0, rest, equilibrate, response)
+    u, lam, k, status, e = gauss_newton(spec, regulariser_weights(spec, params), target, known_values, u0, lam0, K0,
+                                        rest, equilibrate, response)
     markers = effector_positions(model, full_displacement(model, u), "markers")
     return EstimateResult(lam, u, markers, e, k, status)
 
 
+def _as_float_vector(x, what: str) -> np.ndarray:
+    """x as a float64 array, or a ValueError naming `what` (strings, None, objects)."""
+    if x is None:
+        raise ValueError(f"{what} is None; pass an array of numbers (an empty one if there is none)")
+    try:
+        a = np.asarray(x, dtype=np.float64)
+    except (TypeError, ValueError) as err:
+        raise ValueError(f"{what} must be numbers, got {type(x).__name__} {x!r:.60}: {err}") from None
+    return a
+
+
 def validate_frame(model: Model, spec: InverseSpec, target, known_values):
-    """Clear errors for a frame before it reaches the jitted estimator (shapes, NaN, range)."""
+    """Clear errors for a frame before it reaches the jitted estimator (type, shapes, NaN, range)."""
     m = _readout_size(model, spec)
-    target = np.asarray(target, float)
-    known_values = np.asarray(known_values, float).reshape(-1)
+    target = _as_float_vector(target, "targets")
+    known_values = _as_float_vector(known_values, "known actuation").reshape(-1)
     n_known = sum(spec.known)
     if target.shape != (m,):
         raise ValueError(f"targets must have shape ({m},) for effector {spec.effector!r} ({spec.readout}), "
@@ -402,6 +481,17 @@ def validate_frame(model: Model, spec: InverseSpec, target, known_values):
     return target, known_values
 
 
+def _check_previous(previous, n_free: int, n_act: int) -> None:
+    """A warm start must be an EstimateResult of this model and spec (state and actuation sizes)."""
+    if not isinstance(previous, EstimateResult):
+        raise ValueError(f"previous must be an EstimateResult (the last frame's estimate) or None, "
+                         f"got {type(previous).__name__}")
+    if np.shape(previous.u) != (n_free,) or np.shape(previous.lam) != (n_act,):
+        raise ValueError(f"previous is from another model or inverse problem: its state has shape "
+                         f"{np.shape(previous.u)} and actuation {np.shape(previous.lam)}, this one "
+                         f"({n_free},) and ({n_act},)")
+
+
 def _readout_size(model, spec):
     k = model.effectors[spec.effector][0].shape[0]
     return k if spec.readout == "angles" else 2 * k
@@ -416,14 +506,18 @@ def estimate(model: Model, spec: InverseSpec, params: Params, target, known_valu
 
     target: readout values (angles [rad] or flattened (x, z) positions [m]); known_values:
     the known actuators' values in spec order (e.g. the pressure [Pa]); previous: the last
-    frame's result (warm start of u and lam). Raises ValueError on bad input (check=True);
-    otherwise bad input gives status BAD_INPUT. A result whose status is not CONVERGED is
-    not an estimate: the caller must look at `status`.
+    frame's result (warm start of u and lam). Raises ValueError on bad input (check=True:
+    targets, known actuation, non-physical params, a warm start of another model); otherwise
+    bad input gives status BAD_INPUT. A result whose status is not Status.CONVERGED is not an
+    estimate (POOR_FIT included): the caller must look at `status`.
     """
     from .reduced import ReducedModel, estimate_reduced_jit
     full = model.full if isinstance(model, ReducedModel) else model
     if check:
         target, known_values = validate_frame(full, spec, target, known_values)
+        fsolver.validate_params(params)
+        if previous is not None:
+            _check_previous(previous, full.static.n_free, spec.n)
     params = fsolver.canonical_params(params)
     dtype = params.E.dtype
     if previous is None:
@@ -454,7 +548,7 @@ def estimator_objective(model, spec, params, target, lam, u0):
     lam, params and target through the implicit equilibrium)."""
     res = fsolver.newton_solve(model, with_actuation(model, spec, params, lam), jax.lax.stop_gradient(u0), spec.newton)
     e = readout(model, spec, full_displacement(model, res.u)) - target
-    return 0.5 * e @ e + 0.5 * spec.eps * lam @ (jnp.asarray(spec.S_diag) * lam)
+    return 0.5 * e @ e + 0.5 * spec.eps * lam @ (regulariser_weights(spec, params) * lam)
 
 
 def differentiable_estimate(model: Model, spec: InverseSpec, params: Params, target, known_values,

@@ -306,16 +306,35 @@ def face_centroids_normals(nodes: np.ndarray, faces: np.ndarray):
 # ---------------------------------------------------------------- checks
 
 
-def check_mesh(mesh: Mesh, rel_volume_tol: float = 1e-9) -> dict:
+def _check_mid_edge_nodes(mesh: Mesh, corners, where: str, tol: float) -> None:
+    """TET10: each mid-edge node within tol x its edge's length of the edge's midpoint. This mesh
+    builder puts them exactly there; a curved-edge mesh from elsewhere may move them a little, but
+    far off the edge the quadratic map folds (negative Jacobian inside the element)."""
+    a, b = TET10_EDGES[:, 0], TET10_EDGES[:, 1]
+    mid = 0.5 * (corners[:, a] + corners[:, b])  # (n_el, 6, 3), edges in VTK order
+    length = np.linalg.norm(corners[:, b] - corners[:, a], axis=-1)
+    off = np.linalg.norm(mesh.nodes[mesh.cells[:, 4:]] - mid, axis=-1) / length
+    el, k = np.unravel_index(np.argmax(off), off.shape)
+    if off[el, k] > tol:
+        raise MeshError(f"{where}: TET10 mid-edge node {mesh.cells[el, 4 + k]} of element {el} lies "
+                        f"{off[el, k]:.2f} edge lengths from its edge's midpoint (allowed {tol:g})")
+
+
+def check_mesh(mesh: Mesh, rel_volume_tol: float = 1e-9, mid_edge_tol: float = 0.25) -> dict:
     """Validate a mesh and its named sets; raise MeshError naming the first problem.
 
-    Checks: inverted or degenerate elements, unreferenced nodes, node sets out of range,
+    Checks: non-finite coordinates, inverted or degenerate elements, TET10 mid-edge nodes off
+    their edges (more than mid_edge_tol of the edge length from its midpoint), unreferenced nodes, node sets out of range,
     every face set referencing boundary nodes, closed chamber surface (each edge shared by
     exactly two faces), embedded points inside the mesh. Returns quality figures: element
     count, minimum/median scaled volume (volume / mean-edge^3, 1/(6*sqrt 2) ~ 0.118 for a
     regular tetrahedron) and the largest edge aspect ratio.
     """
     where = f"mesh {mesh.name!r}"
+    finite = np.all(np.isfinite(mesh.nodes), axis=1)
+    if not finite.all():
+        raise MeshError(f"{where}: {np.count_nonzero(~finite)} node(s) with NaN or infinite coordinates, "
+                        f"first is node {np.flatnonzero(~finite)[0]}")
     if mesh.cells.min() < 0 or mesh.cells.max() >= mesh.n_nodes:
         raise MeshError(f"{where}: cells reference node indices outside 0..{mesh.n_nodes - 1}")
     corners = mesh.nodes[mesh.cells[:, :4]]
@@ -326,6 +345,8 @@ def check_mesh(mesh: Mesh, rel_volume_tol: float = 1e-9) -> dict:
     if bad.size:
         kind = "inverted" if vol[bad[0]] < 0 else "degenerate (zero volume)"
         raise MeshError(f"{where}: {bad.size} element(s) {kind}, first is element {bad[0]}")
+    if mesh.cells.shape[1] == 10:
+        _check_mid_edge_nodes(mesh, corners, where, mid_edge_tol)
     referenced = np.zeros(mesh.n_nodes, bool)
     referenced[mesh.cells.ravel()] = True
     if not referenced.all():

@@ -375,6 +375,7 @@ def estimate_reduced_jit(rm: ReducedModel, spec: inv.InverseSpec, params: Params
 
     q0 = rm.V.T @ u0
     rest = reduced_readout(rm, spec, jnp.zeros_like(q0))
-    q, lam, k, status, e = inv.gauss_newton(spec, target, known_values, q0, lam0, (), rest, equilibrate, response)
+    q, lam, k, status, e = inv.gauss_newton(spec, inv.regulariser_weights(spec, params), target, known_values, q0,
+                                            lam0, (), rest, equilibrate, response)
     markers = embedded_positions(model, "markers", effector_displacements(rm, q, "markers"))
     return inv.EstimateResult(lam, rm.V @ q, markers, e, k, status)

@@ -90,7 +90,7 @@ def test_joint_loss_gradient_matches_finite_differences(finger_setup):
              "chain": np.array([2])}
 
     def loss_eval(th):  # key None: dropout off, a deterministic loss
-        return sum(idf.joint_loss_terms(th, est, data, batch, None, {}).values())
+        return sum(idf.joint_loss_terms(th, est, data, batch, None, {})[0].values())
 
     g = jax.grad(loss_eval)(theta)
     flat, unravel = jax.flatten_util.ravel_pytree(theta)

@@ -42,12 +42,13 @@ def test_finger_round_trip_recovers_force_and_markers(finger_case, qp):
 
 def test_force_bound_is_never_violated(finger_case):
     model, p, spec = finger_case
-    # a shape that needs more force than allowed: the force stops at its bound
+    # a shape that needs more force than allowed: the force stops at its bound, and the
+    # residual it leaves is far above the readout noise -- a poor fit, not an estimate
     U = _forward(model, p._replace(pressure=jnp.asarray(5e3), forces=jnp.array([2.0 * dv.FINGER_MAX_FORCE])))
     for qp in ("clarabel", "jax"):
         s = dataclasses.replace(spec, qp=qp)
         est = inv.estimate(model, s, p, inv.readout(model, s, U), [5e3])
-        assert int(est.status) == inv.CONVERGED
+        assert int(est.status) == inv.Status.POOR_FIT
         assert float(est.lam[1]) <= dv.FINGER_MAX_FORCE + 1e-9
         assert np.isclose(float(est.lam[1]), dv.FINGER_MAX_FORCE, rtol=1e-6)
         assert float(est.lam[0]) == 5e3
@@ -172,3 +173,23 @@ def test_sequence_helper_warm_starts_each_frame(finger_case):
     assert np.allclose([float(r.lam[1]) for r in out], forces, rtol=1e-3)
     cold = inv.estimate(model, spec, p, targets[2], [8e3])
     assert int(out[2].iterations) <= int(cold.iterations)  # the previous frame is a better start than rest
+
+
+def test_estimate_is_exact_in_E_and_scale(finger_case):
+    # equilibria depend on p / E and f / (s E): with the regulariser following E and s, the
+    # estimate at (2 E, 1.5 s) of the same shape is the pressure x 2 and the force x 3 -- with
+    # a regulariser strong enough (eps) that a frozen one would visibly break it. The
+    # constraint layer's penalty EA is the one term that does not scale with s E by itself
+    # (0.1 % in this force here): scaled with it, the model is exact
+    model, p, spec = finger_case
+    spec = dataclasses.replace(spec, eps=1e-2, gn_rtol=1e-10)
+    target = inv.readout(model, spec, _forward(model, p._replace(pressure=jnp.asarray(6e3), forces=jnp.array([2.0]))))
+    a = inv.estimate(model, spec, p, target, [6e3])
+    stiff = p._replace(E=2 * p.E, scale=jnp.asarray(1.5))
+    b = inv.estimate(dataclasses.replace(model, bar_EA=3 * model.bar_EA), spec, stiff, target, [12e3])
+    assert int(a.status) == int(b.status) == inv.Status.CONVERGED
+    assert abs(float(a.lam[1]) - 2.0) > 1e-3  # the regulariser does move this estimate
+    np.testing.assert_allclose(float(b.lam[1]), 3.0 * float(a.lam[1]), rtol=1e-7)
+    np.testing.assert_allclose(np.asarray(b.u), np.asarray(a.u), rtol=1e-6, atol=1e-12)
+    S = np.asarray(inv.regulariser_weights(spec, stiff))
+    np.testing.assert_allclose(S, np.asarray(spec.S_diag) / np.array([4.0, 9.0]), rtol=1e-12)

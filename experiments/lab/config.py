@@ -58,6 +58,17 @@ REALISTIC = {
     #     thickness is the largest influence on printed TPU stiffness)
     "wall_thickness": {"scale": 1.08},
 }
+# physically allowed values of each parameter: (low, high, low_open); a negative hysteresis
+# width or clamp stiffness is no effect a lab can have, so it is refused, not recorded
+_INF = float("inf")
+RANGES = {
+    "width": (0.0, 1.0, False), "relax_amplitude": (0.0, 1.0, False), "relax_tau_s": (0.0, _INF, True),
+    "drift_per_min": (-1.0, 1.0, False), "c": (0.0, 0.5, False), "c2": (0.0, _INF, False),
+    "c3": (0.0, _INF, False), "tilt_deg": (-90.0, 90.0, False), "k_strip": (0.0, _INF, True),
+    "k_finger": (0.0, _INF, True), "sigma_m": (0.0, 0.01, False), "bias_n": (-100.0, 100.0, False),
+    "drift_n_per_min": (-100.0, 100.0, False), "scale": (0.5, 2.0, False),
+}
+_OFFSET_RANGE = (-1.0, 1.0, False)  # stream latencies "<stream>_s" [s]
 EFFECTS = tuple(REALISTIC)
 APPLIES = {
     "strip": tuple(e for e in EFFECTS if e not in ("contact_location", "ft_bias_drift", "wall_thickness")),
@@ -107,6 +118,29 @@ def make_config(rig: str, effects=(), seed: int = 0, sessions=None, keyframe_hz:
     return validate(LabConfig(rig, int(seed), float(hz), dict(sessions or SESSIONS.get(rig, {})), eff))
 
 
+def _number(value, where: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or value != value:
+        raise ConfigError(f"{where} must be a finite number, got {value!r}")
+    return float(value)
+
+
+def _check_param(effect: str, name: str, value, source: str) -> None:
+    """ConfigError naming the effect and parameter unless value is a number in RANGES (prony: a
+    list of [g >= 0, tau > 0 s] pairs)."""
+    where = f"{source}: effects.{effect}.{name}"
+    if name == "prony":
+        if not isinstance(value, (list, tuple)) or not all(isinstance(t, (list, tuple)) and len(t) == 2 for t in value):
+            raise ConfigError(f"{where} must be a list of [g, tau_s] pairs, got {value!r}")
+        for i, (g, tau) in enumerate(value):
+            if not (_number(g, f"{where}[{i}][0]") >= 0 and _number(tau, f"{where}[{i}][1]") > 0):
+                raise ConfigError(f"{where}[{i}]: need g >= 0 and tau > 0 s, got g = {g}, tau = {tau}")
+        return
+    lo, hi, lo_open = RANGES.get(name, _OFFSET_RANGE)
+    v = _number(value, where)
+    if not ((v > lo if lo_open else v >= lo) and v <= hi):
+        raise ConfigError(f"{where} = {v:g} outside its physical range {'(' if lo_open else '['}{lo:g}, {hi:g}]")
+
+
 def validate(cfg: LabConfig, source: str = "config") -> LabConfig:
     if cfg.rig not in APPLIES:
         raise ConfigError(f"{source}: rig {cfg.rig!r} unknown; 'strip' or 'finger'")
@@ -119,14 +153,16 @@ def validate(cfg: LabConfig, source: str = "config") -> LabConfig:
         if bad:
             raise ConfigError(f"{source}: effect {e!r} has unknown parameters {sorted(bad)}; "
                               f"known: {sorted(REALISTIC[e])}")
+        for name, value in params.items():
+            _check_param(e, name, value, source)
     allowed = set(SESSIONS[cfg.rig])
     if not cfg.sessions or set(cfg.sessions) - allowed:
         raise ConfigError(f"{source}: sessions {sorted(cfg.sessions)} must be a non-empty subset of "
                           f"{sorted(allowed)} for the {cfg.rig}")
     for s, d in cfg.sessions.items():
-        if not d > 0:
+        if not _number(d, f"{source}: sessions.{s}") > 0:
             raise ConfigError(f"{source}: session {s!r} duration must be > 0 s, got {d}")
-    if not cfg.keyframe_hz > 0:
+    if not _number(cfg.keyframe_hz, f"{source}: keyframe_hz") > 0:
         raise ConfigError(f"{source}: keyframe_hz must be > 0")
     return cfg
 
@@ -150,7 +186,10 @@ def load_config(path) -> LabConfig:
     for e in overrides:
         if e not in REALISTIC:
             raise ConfigError(f"{path}: unknown effect {e!r}; known: {EFFECTS}")
-    cfg = LabConfig(raw["rig"], int(raw.get("seed", 0)), float(raw.get("keyframe_hz", KEYFRAME_HZ.get(raw["rig"], 2.5))),
+    seed = raw.get("seed", 0)
+    if isinstance(seed, bool) or not isinstance(seed, int):
+        raise ConfigError(f"{path}: seed must be an integer, got {seed!r}")
+    cfg = LabConfig(raw["rig"], seed, _number(raw.get("keyframe_hz", KEYFRAME_HZ.get(raw["rig"], 2.5)), f"{path}: keyframe_hz"),
                     dict(raw.get("sessions") or SESSIONS.get(raw["rig"], {})),
                     {e: {**REALISTIC[e], **p} for e, p in overrides.items()})
     return validate(cfg, str(path))
