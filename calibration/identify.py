@@ -35,8 +35,6 @@ import dataclasses
 import hashlib
 import io
 import json
-import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -47,6 +45,7 @@ import numpy as np
 import optax
 
 from fem_jax import inverse as inv
+from fem_jax.files import atomic_write
 from fem_jax.model import effector_positions, full_displacement
 from fem_jax.solver import equilibrium
 
@@ -215,27 +214,6 @@ def fit_scale(est: ch.Estimator, mp: ch.ModelParams, targets, frames: Frames, id
 
 
 # ---------------------------------------------------------------- the joint fit
-
-
-def _atomic_write_bytes(path: Path, data: bytes) -> None:
-    """Write data to path atomically (a temporary file beside it, fsynced, then renamed over
-    it): a reader, or a resume after a kill, sees the old file or the new one, never half."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
-def write_json(path, obj) -> None:
-    """Results as JSON, written atomically (a reader never sees half a file)."""
-    _atomic_write_bytes(Path(path), (json.dumps(obj, indent=1) + "\n").encode())
 
 
 @dataclass(frozen=True)
@@ -421,7 +399,7 @@ def write_checkpoint(path, meta: dict, arrays: dict) -> None:
     arrays = {k: np.asarray(v) for k, v in arrays.items()}
     buf = io.BytesIO()
     np.savez(buf, **arrays, **{_META: np.array(meta_json), _SHA: np.array(_checksum(meta_json, arrays))})
-    _atomic_write_bytes(Path(path), buf.getvalue())
+    atomic_write(Path(path), buf.getvalue())
 
 
 def read_checkpoint(path) -> tuple[dict, dict]:

@@ -158,6 +158,7 @@ def main(argv=None):
     args = ap.parse_args(argv)
     jax.config.update("jax_enable_x64", True)
     from calibration import identify as idf
+    from fem_jax.files import write_json
 
     t0 = time.time()
     args.out.mkdir(parents=True, exist_ok=True)
@@ -204,8 +205,8 @@ def main(argv=None):
                                       for r in ("strip", "finger")},
         "wall_s": time.time() - t0,
     })
-    idf.write_json(args.out / "identification.json", summary)
-    idf.write_json(args.out / "identification_details.json", rig_results)
+    write_json(args.out / "identification.json", summary)
+    write_json(args.out / "identification_details.json", rig_results)
     plots(args.out, rig_results)
     print(json.dumps(summary, indent=1))
     return 0

@@ -13,8 +13,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import tempfile
 from pathlib import Path
 
 import jax
@@ -29,6 +27,7 @@ import numpy as np  # noqa: E402
 
 import fem_jax as fj  # noqa: E402
 from fem_jax import devices as dv  # noqa: E402
+from fem_jax.files import write_json  # noqa: E402
 
 
 def _case(model, params, label):
@@ -68,10 +67,7 @@ def main(argv=None):
         ax.legend(loc="best", fontsize=8, markerscale=4)
     fig.tight_layout()
     fig.savefig(out / "deformed_shapes.png", dpi=130)
-    fd, tmp = tempfile.mkstemp(dir=out, suffix=".tmp")
-    with os.fdopen(fd, "w") as f:
-        json.dump(cases, f, indent=1)
-    os.replace(tmp, out / "solve_devices.json")
+    write_json(out / "solve_devices.json", cases)
     print(f"wrote {out}/*.vtu, {out}/deformed_shapes.png, {out}/solve_devices.json")
 
 

@@ -1,14 +1,13 @@
 """Export of a solved state to VTK's XML unstructured grid (.vtu, opens in ParaView)."""
 from __future__ import annotations
 
-import os
-import tempfile
 from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .files import atomic_write
 from .materials import cauchy_stress
 from .model import Model, Params, _deformation_gradients
 
@@ -57,9 +56,4 @@ def write_vtu(path: str | Path, model: Model, U: jax.Array, params: Params) -> P
 </Piece></UnstructuredGrid>
 </VTKFile>
 """
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
-    with os.fdopen(fd, "w") as f:
-        f.write(xml)
-    os.replace(tmp, path)
-    return path
+    return atomic_write(path, xml)
