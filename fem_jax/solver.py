@@ -46,7 +46,9 @@ class NewtonOptions(NamedTuple):
     max_increments: load increments tried (accepted and cut back) before giving up;
     progress_steps: an increment whose Newton decrement |r . du| [J] has not fallen 4x in
     this many iterations is cut back; first_damping: so is one whose full steps (or first
-    two steps) must be shortened below this fraction of the Newton step [-];
+    two steps) must be shortened below this fraction of the Newton step [-] (the finger's
+    first steps from rest inflate its roof and are damped to ~0.2 on their way to the membrane
+    solution: that increment is fine, so the threshold sits below it);
     target_step_iters: an increment that converged in at most this many iterations doubles
     the next one, in more than twice as many it halves it (see `newton_loop`).
     """
@@ -63,7 +65,7 @@ class NewtonOptions(NamedTuple):
     linear_solver: str = linsolve.DEFAULT_SOLVER
     max_increments: int = 40
     progress_steps: int = 4
-    first_damping: float = 0.25
+    first_damping: float = 0.1
     target_step_iters: int = 10
 
 
