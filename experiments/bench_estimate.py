@@ -71,7 +71,7 @@ def _profile(model, spec, params, u):
     K = jax.jit(lambda u: fj.tangent_values(model, u, params))
     S = jax.jit(lambda k, b: linsolve.solve(model.static, k, b))
     Wf = jax.jit(lambda u: inv.effector_response(model, spec, params, u)[1])
-    d, W, _ = inv._response_jit(model, spec, params, u)
+    d, W, _ = inv.effector_response_jit(model, spec, params, u)
     P, q = inv.qp_objective_terms(spec, W, jnp.zeros_like(d), inv.actuation_of(model, spec, params),
                                   inv.regulariser_weights(spec, params))
     lb, ub = jnp.asarray(spec.lower), jnp.asarray(spec.upper)
@@ -94,7 +94,7 @@ def _summary(device, model, spec, params, results, wall, U_true, extra=None):
     tip_est = np.array([np.asarray(r.markers)[-1] for r in results])
     base = np.asarray(model.nodes)[np.asarray(model.static.mesh.node_sets["clamped"])].mean(0)
     tip_err = np.linalg.norm(tip_est - tip_true, axis=1) / np.linalg.norm(tip_true - base, axis=1)
-    _, W, _ = inv._response_jit(model, spec, inv.with_actuation(model, spec, params, results[-1].lam), results[-1].u)
+    _, W, _ = inv.effector_response_jit(model, spec, inv.with_actuation(model, spec, params, results[-1].lam), results[-1].u)
     free = ~np.array(spec.known)
     status = np.array([int(r.status) for r in results])
     row = dict(device=device, dofs=int(model.static.n_free), estimate_hz=round(len(results) / wall, 2),
@@ -163,7 +163,7 @@ def bench_strip(frames, qp, reduced_qp=None):
     p = fj.make_params(model, **dv.STRIP_MATERIAL)
     spec = dv.strip_spec(model, p, qp=qp)  # the well-posed five of the paper's six pads
     six = dv.strip_spec(model, p, pads=tuple(n for n in model.static.pad_names if n.startswith("f")), qp=qp)
-    _, W6, _ = inv._response_jit(model, six, p, jnp.zeros(model.static.n_free))
+    _, W6, _ = inv.effector_response_jit(model, six, p, jnp.zeros(model.static.n_free))
     s = np.linspace(0, 2 * np.pi, frames)
     f_max = 0.5 * dv.strip_nominal_force()
     a = f_max * np.sin(s)

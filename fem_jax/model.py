@@ -274,13 +274,13 @@ def full_displacement(model: Model, u: jax.Array) -> jax.Array:
     return jnp.zeros(3 * n, u.dtype).at[model.free].set(u).reshape(n, 3)
 
 
-def _deformation_gradients(u_e, dNdX):
+def deformation_gradients(u_e, dNdX):
     """F (n_q, 3, 3) at the quadrature points of one element from its nodal u_e (n_en, 3)."""
     return jnp.eye(3) + jnp.einsum("ai,qaj->qij", u_e, dNdX)
 
 
 def _tet_energy(material, u_e, dNdX, w, E, nu):
-    F = _deformation_gradients(u_e, dNdX)
+    F = deformation_gradients(u_e, dNdX)
     psi = jax.vmap(energy_density, in_axes=(None, 0, None, None))(material, F, E, nu)
     return jnp.dot(w, psi)
 
@@ -295,7 +295,7 @@ def element_stiffness(material, ue, dNdX, w, E, nu):
     h_a = H G_a: three rank-n_q products per element instead of the 9 x 9 tangent contracted
     with every node pair (2.5x faster assembly). Other laws contract `material_tangent`."""
     n_el, n_q, n_en, _ = dNdX.shape
-    F = jax.vmap(_deformation_gradients)(ue, dNdX).reshape(-1, 3, 3)
+    F = jax.vmap(deformation_gradients)(ue, dNdX).reshape(-1, 3, 3)
     if material == "neo_hookean":
         H, a, mu, lam = neo_hookean_tangent_terms(F, E, nu)
         h = jnp.einsum("eqij,eqaj->eqai", H.reshape(n_el, n_q, 3, 3), dNdX).reshape(n_el, n_q, 3 * n_en)
@@ -328,7 +328,9 @@ def chamber_volume(model: Model, u_full: jax.Array) -> jax.Array:
     return jnp.sum(jax.vmap(_face_volume)(x[model.chamber]))
 
 
-def _bar_energy(x_b, l0, EA):
+def bar_energy(x_b, l0, EA):
+    """Penalty energy [J] of one constraint-layer segment: ends x_b (2, 3) [m], rest length l0 [m],
+    axial stiffness EA [N] (CableConstraint-like, a stiff bar: EA / (2 l0) (l - l0)^2)."""
     l = jnp.linalg.norm(x_b[1] - x_b[0])
     return 0.5 * EA / l0 * (l - l0) ** 2
 
@@ -341,7 +343,7 @@ def external_forces(model: Model, params: Params) -> jax.Array:
 
 def _tet_forces(material, u_e, dNdX, w, E, nu):
     """Element internal forces (n_en, 3) [N]: sum_q w_q P(F_q) grad N_a."""
-    F = _deformation_gradients(u_e, dNdX)
+    F = deformation_gradients(u_e, dNdX)
     P = jax.vmap(first_piola, in_axes=(None, 0, None, None))(material, F, E, nu)
     return jnp.einsum("q,qij,qaj->ai", w, P, dNdX)
 
@@ -353,7 +355,7 @@ def _energy_without_body(model: Model, u: jax.Array, params: Params) -> jax.Arra
         e = e - params.scale * params.pressure * (chamber_volume(model, U) - model.chamber_v0)
     if model.bars.shape[0]:
         x = model.nodes + U
-        e = e + jnp.sum(jax.vmap(_bar_energy, in_axes=(0, 0, None))(x[model.bars], model.bar_l0, model.bar_EA))
+        e = e + jnp.sum(jax.vmap(bar_energy, in_axes=(0, 0, None))(x[model.bars], model.bar_l0, model.bar_EA))
     return e
 
 
@@ -399,7 +401,7 @@ def tangent_values(model: Model, u: jax.Array, params: Params) -> jax.Array:
         data = data.at[model.face_map.ravel()].add((-params.scale * params.pressure * Hf).ravel())
     if model.bars.shape[0]:
         x = model.nodes + U
-        Hb = jax.vmap(jax.hessian(lambda xb, l0: _bar_energy(xb.reshape(2, 3), l0, model.bar_EA)))(
+        Hb = jax.vmap(jax.hessian(lambda xb, l0: bar_energy(xb.reshape(2, 3), l0, model.bar_EA)))(
             x[model.bars].reshape(model.bars.shape[0], -1), model.bar_l0)
         data = data.at[model.bar_map.ravel()].add(Hb.ravel())
     return data[:nnz]

@@ -32,17 +32,17 @@ from __future__ import annotations
 import sys
 from dataclasses import dataclass, field
 from functools import partial
-from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 from scipy.optimize import nnls
 
+from . import estimator as est
 from . import inverse as inv
 from . import solver as fsolver
 from .materials import energy_density, first_piola, material_tangent
-from .model import Model, Params, _bar_energy, chamber_volume, dof_indices, embedded_positions, full_displacement
+from .model import Model, Params, bar_energy, chamber_volume, dof_indices, embedded_positions, full_displacement
 
 
 @dataclass(frozen=True, eq=False)
@@ -76,6 +76,10 @@ class ReducedModel:
     grav_r: jax.Array       # (3, r) projected nodal volumes per axis [m^3]
     eff_V: dict             # point-set name -> (k, n_en, 3, r) basis at each point's element
     static: ReducedStatic = field(metadata=dict(static=True))
+
+    def estimate_frame(self, spec: est.InverseSpec, params: Params, target, known_values, u0, lam0) -> est.EstimateResult:
+        """One frame of `inverse.estimate` on this discretisation (`estimate_reduced_jit`)."""
+        return estimate_reduced_jit(self, spec, params, target, known_values, u0, lam0)
 
 
 def _full_basis(model: Model, V: np.ndarray) -> np.ndarray:
@@ -152,7 +156,7 @@ def _rest_energy(rm: ReducedModel, q: jax.Array, params: Params) -> jax.Array:
     dv = rm.vol_1 @ q + q @ rm.vol_2 @ q + jnp.einsum("ijk,i,j,k->", rm.vol_3, q, q, q)
     e = e - params.scale * params.pressure * dv
     if rm.bar_x0.shape[0]:
-        e = e + jnp.sum(jax.vmap(_bar_energy, in_axes=(0, 0, None))(
+        e = e + jnp.sum(jax.vmap(bar_energy, in_axes=(0, 0, None))(
             rm.bar_x0 + _local(rm.bar_V, q, (2, 3)), rm.full.bar_l0, rm.full.bar_EA))
     return e
 
@@ -189,7 +193,7 @@ def reduced_tangent(rm: ReducedModel, q: jax.Array, params: Params) -> jax.Array
     K = K - params.scale * params.pressure * (2.0 * rm.vol_2 + 6.0 * rm.vol_3 @ q)  # exact volume Hessian
     if rm.bar_x0.shape[0]:
         x = (rm.bar_x0 + _local(rm.bar_V, q, (2, 3))).reshape(-1, 6)
-        Hb = jax.vmap(jax.hessian(lambda xb, l0: _bar_energy(xb.reshape(2, 3), l0, rm.full.bar_EA)))(x, rm.full.bar_l0)
+        Hb = jax.vmap(jax.hessian(lambda xb, l0: bar_energy(xb.reshape(2, 3), l0, rm.full.bar_EA)))(x, rm.full.bar_l0)
         K = K + _project(rm.bar_V, Hb)
     return K
 
@@ -237,7 +241,7 @@ def ecsw_select(G: np.ndarray, tol: float, max_pieces: int | None = None):
     return sel, xi, float(np.linalg.norm(res) / nb)
 
 
-def sample_actuation(spec: inv.InverseSpec, n: int, fraction: float = 1.0, seed: int = 0) -> np.ndarray:
+def sample_actuation(spec: est.InverseSpec, n: int, fraction: float = 1.0, seed: int = 0) -> np.ndarray:
     """(n, n_act) actuation values uniform in the spec's box with every bound scaled by
     `fraction` about zero load (a box that excludes zero keeps its side)."""
     rng = np.random.default_rng(seed)
@@ -245,14 +249,14 @@ def sample_actuation(spec: inv.InverseSpec, n: int, fraction: float = 1.0, seed:
     return lo + (hi - lo) * rng.random((n, spec.n))
 
 
-def _snapshots(model: Model, spec: inv.InverseSpec, params: Params, samples: np.ndarray, progress: bool):
+def _snapshots(model: Model, spec: est.InverseSpec, params: Params, samples: np.ndarray, progress: bool):
     """Full-order equilibria (k, n_free) and sensitivities du/dlam (k, n_free, n_act) at the
     samples (each warm-started from the nearest solved one)."""
     from tqdm import tqdm
     U, X, solved = [], [], []
     response = jax.jit(lambda p, u: inv.effector_response(model, spec, p, u)[2])
     for lam in tqdm(samples, desc="reduced model: snapshots", unit="solve", disable=not progress, file=sys.stderr):
-        p = inv.with_actuation(model, spec, params, jnp.asarray(lam))
+        p = est.with_actuation(model, spec, params, jnp.asarray(lam))
         u0 = U[int(np.argmin([np.linalg.norm(lam - s) for s in solved]))] if solved else None
         res = fsolver.equilibrium(model, p, u0=u0)
         if not bool(res.converged) and u0 is not None:
@@ -288,7 +292,7 @@ def _stack_scaled(g):
     return (g[ok] / tot[ok, None, None]).reshape(-1, g.shape[2])
 
 
-def build_reduced(model: Model, spec: inv.InverseSpec, params: Params, n_samples: int = 48,
+def build_reduced(model: Model, spec: est.InverseSpec, params: Params, n_samples: int = 48,
                   fraction: float = 1.0, pod_tol: float = 1e-4, ecsw_tol: float = 1e-3, seed: int = 0,
                   samples: np.ndarray | None = None, progress: bool = True) -> ReducedModel:
     """Train a reduced model for the inverse problem `spec` at the material of `params`.
@@ -330,17 +334,17 @@ def effector_displacements(rm: ReducedModel, q: jax.Array, name: str) -> jax.Arr
     return jnp.einsum("kair,r->kai", rm.eff_V[name], q)
 
 
-def reduced_readout(rm: ReducedModel, spec: inv.InverseSpec, q: jax.Array) -> jax.Array:
+def reduced_readout(rm: ReducedModel, spec: est.InverseSpec, q: jax.Array) -> jax.Array:
     """The effector readout (m,) of the reduced state q."""
-    return inv.readout_local(rm.full, spec, effector_displacements(rm, q, spec.effector))
+    return est.readout_local(rm.full, spec, effector_displacements(rm, q, spec.effector))
 
 
-def reduced_response(rm: ReducedModel, spec: inv.InverseSpec, params: Params, q: jax.Array):
+def reduced_response(rm: ReducedModel, spec: est.InverseSpec, params: Params, q: jax.Array):
     """(readout (m,), W (m, n_act), dq/dlam (r, n_act), K_r (r, r)) at a reduced equilibrium q.
     The actuators enter only the non-body terms, so dr/dlam differentiates those alone."""
-    lam0 = inv.actuation_of(rm.full, spec, params)
+    lam0 = est.actuation_of(rm.full, spec, params)
     dr = jax.jacfwd(lambda l: jax.grad(_rest_energy, argnums=1)(
-        rm, q, inv.with_actuation(rm.full, spec, params, l)))(lam0)
+        rm, q, est.with_actuation(rm.full, spec, params, l)))(lam0)
     K = reduced_tangent(rm, q, params)
     Xq = -jnp.linalg.solve(K, dr)
     J = jax.jacfwd(lambda z: reduced_readout(rm, spec, z))(q)  # (m, r): r is small
@@ -348,8 +352,8 @@ def reduced_response(rm: ReducedModel, spec: inv.InverseSpec, params: Params, q:
 
 
 @partial(jax.jit, static_argnums=(1,))
-def estimate_reduced_jit(rm: ReducedModel, spec: inv.InverseSpec, params: Params, target, known_values, u0,
-                         lam0) -> inv.EstimateResult:
+def estimate_reduced_jit(rm: ReducedModel, spec: est.InverseSpec, params: Params, target, known_values, u0,
+                         lam0) -> est.EstimateResult:
     """One frame on the reduced model (jitted; see `inv.estimate`, which dispatches here): the
     same Gauss-Newton QP iterations. u0 and the result's u are full (n_free,) states."""
     model = rm.full
@@ -359,10 +363,10 @@ def estimate_reduced_jit(rm: ReducedModel, spec: inv.InverseSpec, params: Params
         # dense Newton steps from the prediction (an r x r tangent is cheap to refresh; chord
         # steps on the last one stall on the strip -- measured slower); the globalised Newton
         # loop if they stall, then from rest
-        p = inv.with_actuation(model, spec, params, lam)
+        p = est.with_actuation(model, spec, params, lam)
         # ||f_ext||: the body's forces vanish at q = 0, the other terms' gradient is cheap
         tol = opts.rtol * jnp.linalg.norm(jax.grad(_rest_energy, argnums=1)(rm, jnp.zeros_like(q), p))
-        q, rn = inv.local_steps(lambda z: reduced_residual(rm, z, p),
+        q, rn = est.local_steps(lambda z: reduced_residual(rm, z, p),
                                 lambda z, r: jnp.linalg.solve(reduced_tangent(rm, z, p), r), q, tol)
         res = jax.lax.cond(rn <= tol, lambda: fsolver.EquilibriumResult(q, 0, rn, True, 1.0),
                            lambda: reduced_newton(rm, p, q, opts))
@@ -370,12 +374,12 @@ def estimate_reduced_jit(rm: ReducedModel, spec: inv.InverseSpec, params: Params
         return res.u, res.converged
 
     def response(lam, q):
-        d, W, Xq, _ = reduced_response(rm, spec, inv.with_actuation(model, spec, params, lam), q)
+        d, W, Xq, _ = reduced_response(rm, spec, est.with_actuation(model, spec, params, lam), q)
         return d, W, Xq, ()  # nothing to carry: equilibrate refreshes its own tangents
 
     q0 = rm.V.T @ u0
     rest = reduced_readout(rm, spec, jnp.zeros_like(q0))
-    q, lam, k, status, e = inv.gauss_newton(spec, inv.regulariser_weights(spec, params), target, known_values, q0,
+    q, lam, k, status, e = est.gauss_newton(spec, est.regulariser_weights(spec, params), target, known_values, q0,
                                             lam0, (), rest, equilibrate, response)
     markers = embedded_positions(model, "markers", effector_displacements(rm, q, "markers"))
-    return inv.EstimateResult(lam, rm.V @ q, markers, e, k, status)
+    return est.EstimateResult(lam, rm.V @ q, markers, e, k, status)

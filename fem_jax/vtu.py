@@ -9,13 +9,13 @@ import numpy as np
 
 from .files import atomic_write
 from .materials import cauchy_stress
-from .model import Model, Params, _deformation_gradients
+from .model import Model, Params, deformation_gradients
 
 
 def element_stress(model: Model, U: jax.Array, params: Params) -> np.ndarray:
     """Cauchy stress (n_el, 3, 3) [Pa] averaged over each element's quadrature points."""
     mat = model.static.material
-    F = jax.vmap(_deformation_gradients)(U[model.cells], model.dNdX)  # (n_el, n_q, 3, 3)
+    F = jax.vmap(deformation_gradients)(U[model.cells], model.dNdX)  # (n_el, n_q, 3, 3)
     sig = jax.vmap(jax.vmap(lambda f: cauchy_stress(mat, f, params.E * params.scale, params.nu)))(F)
     w = model.qweights / model.qweights.sum(axis=1, keepdims=True)
     return np.asarray(jnp.einsum("eq,eqij->eij", w, sig))

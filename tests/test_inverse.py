@@ -66,7 +66,7 @@ def test_jax_qp_matches_clarabel_on_random_instances():
         if n > 1 and trial % 3 == 0:
             lb[0] = ub[0] = 0.3  # a known component (equality)
         x_jax, ok_jax = inv.solve_box_qp_jax(jnp.asarray(P), jnp.asarray(q), jnp.asarray(lb), jnp.asarray(ub))
-        x_cl, ok_cl = inv._clarabel_host(P, q, lb, ub)
+        x_cl, ok_cl = inv.solve_box_qp_clarabel(jnp.asarray(P), jnp.asarray(q), jnp.asarray(lb), jnp.asarray(ub))
         assert bool(ok_jax) and bool(ok_cl)
         assert np.all(np.asarray(x_jax) >= lb - 1e-12) and np.all(np.asarray(x_jax) <= ub + 1e-12)
         assert np.max(np.abs(np.asarray(x_jax) - x_cl)) < 1e-6, (trial, x_jax, x_cl)
