@@ -382,14 +382,19 @@ class CheckpointError(ValueError):
     another fit. The message names the file."""
 
 
-def _checksum(meta_json: str, arrays: dict) -> str:
-    """sha256 over the metadata and every array's name, dtype, shape and bytes."""
-    h = hashlib.sha256(meta_json.encode())
-    for name in sorted(arrays):
-        a = np.ascontiguousarray(arrays[name])
+def _sha256(head: str, named_arrays) -> str:
+    """sha256 over head and, for each (name, array), its name, dtype, shape and bytes."""
+    h = hashlib.sha256(head.encode())
+    for name, a in named_arrays:
+        a = np.ascontiguousarray(a)
         h.update(f"{name}:{a.dtype.str}:{a.shape}".encode())
         h.update(a.tobytes())
     return h.hexdigest()
+
+
+def _checksum(meta_json: str, arrays: dict) -> str:
+    """sha256 over the metadata and every array's name, dtype, shape and bytes."""
+    return _sha256(meta_json, ((name, arrays[name]) for name in sorted(arrays)))
 
 
 def write_checkpoint(path, meta: dict, arrays: dict) -> None:
@@ -432,14 +437,9 @@ def data_digest(data: RigData) -> str:
     """sha256 of everything a fit reads of the data: the rig and, per session, its frames,
     shape vectors, regressor inputs and valid frames -- bit for bit (loading a recording runs
     no iterative solve: the same files give the same bytes in every process)."""
-    h = hashlib.sha256(data.rig.encode())
-    for s in sorted(data.frames):
-        f = data.frames[s]
-        for name, a in [*zip(f._fields, f), ("Y", data.Y[s]), ("X", data.X[s]), ("valid", data.valid[s])]:
-            a = np.ascontiguousarray(a)
-            h.update(f"{s}/{name}:{a.dtype.str}:{a.shape}".encode())
-            h.update(a.tobytes())
-    return h.hexdigest()
+    return _sha256(data.rig, ((f"{s}/{name}", a) for s in sorted(data.frames)
+                              for name, a in [*zip(data.frames[s]._fields, data.frames[s]), ("Y", data.Y[s]),
+                                              ("X", data.X[s]), ("valid", data.valid[s])]))
 
 
 def _split_start(theta0) -> dict:

@@ -18,9 +18,9 @@ def strip():
     return dv.strip_model("neo_hookean", max_cell=(0.010, 0.005, 0.002), min_cell=None)  # coarse, uniform: test cost
 
 
-@pytest.fixture(scope="session")
-def small_finger():
-    # a short finger, coarse: same features (chamber, constraint layer, pads) at test cost
+def build_small_finger():
+    """A short finger, coarse: same features (chamber, constraint layer, pads) at test cost (also
+    built by test processes of their own, which import this)."""
     g = dv.FingerGeometry(length=0.04, pad_positions=(0.02,), sensor_length=0.03, n_sensor_points=3)
     stl = pathlib.Path(tempfile.mkdtemp()) / "finger_small.stl"
     dv.write_finger_stl(g, stl)
@@ -28,3 +28,6 @@ def small_finger():
     return fj.build_model(mesh, "neo_hookean", pads=dv.finger_pads(g), constraint_EA=g.layer_EA)
 
 
+@pytest.fixture(scope="session")
+def small_finger():
+    return build_small_finger()

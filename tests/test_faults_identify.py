@@ -19,7 +19,6 @@ import pickle
 import re
 import subprocess
 import sys
-import tempfile
 
 import jax
 import jax.flatten_util
@@ -27,7 +26,6 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-import fem_jax as fj
 from calibration import chain as ch
 from calibration import identify as idf
 from calibration import regressors as rg
@@ -292,15 +290,6 @@ def _load_setup(path):
     return data, jax.flatten_util.ravel_pytree(template)[1](jnp.asarray(z["reg"]))
 
 
-def _small_finger_model():
-    """The conftest's small finger (the worker process builds its own)."""
-    g = dv.FingerGeometry(length=0.04, pad_positions=(0.02,), sensor_length=0.03, n_sensor_points=3)
-    stl = pathlib.Path(tempfile.mkdtemp()) / "finger_small.stl"
-    dv.write_finger_stl(g, stl)
-    mesh = dv.finger_mesh(max_cell=(0.012, 0.009, 0.0105), g=g, stl=stl)
-    return fj.build_model(mesh, "neo_hookean", pads=dv.finger_pads(g), constraint_EA=g.layer_EA)
-
-
 def _worker(argv):
     """One process of the resume test: the joint fit of the saved setup from E_START x (1 +
     rel_E), with a checkpoint; writes theta and the step losses."""
@@ -313,7 +302,8 @@ def _worker(argv):
     a = ap.parse_args(argv)
     jax.config.update("jax_enable_x64", True)
     data, reg = _load_setup(a.setup)
-    est = ch.Estimator("finger", _small_finger_model(), None, (0.02,))  # forward model only: no spec
+    from conftest import build_small_finger  # the worker process builds its own
+    est = ch.Estimator("finger", build_small_finger(), None, (0.02,))  # forward model only: no spec
     theta0 = {"model": ch.model_params(E_START * (1 + a.rel_E), 1.0), "regressor": reg}
     theta, hist = idf.joint_fit(theta0, est, data, RESUME_OPTIONS, KEY, checkpoint=pathlib.Path(a.checkpoint),
                                 progress=False, stop_after=a.stop_after)
