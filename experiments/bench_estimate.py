@@ -18,6 +18,14 @@ estimated on a reduced-order model of the same mesh (`fem_jax.reduced`: POD + EC
 full-order equilibria at actuation samples uniform in the estimator's box -- the strip's
 shrunk to its working range -- never on the sequence), with its modes, kept quadrature
 points, training time, and its estimate's distance to the full model's (tip, force).
+
+A third row, "<device> (reduced, batched)", runs the batched reduced chain (`fem_jax.batch`)
+on the sequence resampled to --batch-frames frames (targets interpolated between the truth
+frames): batch_fps (forward, after compile), batch_compile_s, batch_peak_rss_mb (the process'
+peak resident memory during the call), batch_grad_s (value and gradient of the mean-squared
+marker (+ force / 5 N) loss over the converged frames w.r.t. log E, log s and every target
+vector), and its markers' / force's distance to the full estimator's on 20 spread frames (% of
+the length, % of 5 N).
 """
 from __future__ import annotations
 
@@ -123,10 +131,105 @@ def _reduced_row(device, model, spec, params, targets, known, U_true, full_resul
                  pod_error=rm.static.pod_error, ecsw_error=rm.static.ecsw_error,
                  tip_vs_full_estimate_pct_of_length=round(100 * float(np.linalg.norm(tip_red - tip_full, axis=1).max()) / length, 5))
     extra.update(extra_fn(results) if extra_fn else {})
-    return _summary(f"{device} (reduced)", model, spec, params, results, wall, U_true, extra)
+    return _summary(f"{device} (reduced)", model, spec, params, results, wall, U_true, extra), rm
 
 
-def bench_finger(frames, qp, reduced_qp=None):
+def _resample(x, n):
+    """(frames, ...) sampled along the sequence -> (n, ...) by linear interpolation."""
+    x = np.asarray(x, float)
+    s, t = np.linspace(0, 1, len(x)), np.linspace(0, 1, n)
+    flat = x.reshape(len(x), -1)
+    if not flat.shape[1]:
+        return np.zeros((n,) + x.shape[1:])
+    return np.stack([np.interp(t, s, flat[:, j]) for j in range(flat.shape[1])], 1).reshape((n,) + x.shape[1:])
+
+
+def _peak_rss_mb(f):
+    """(f(), peak resident set size of the process during f [MB]): the kernel's high-water
+    mark reset before the call (/proc/self/clear_refs), else getrusage's lifetime peak."""
+    import resource
+    try:
+        with open("/proc/self/clear_refs", "w") as fh:
+            fh.write("5")
+        out = f()
+        with open("/proc/self/status") as fh:
+            hwm = next(int(line.split()[1]) for line in fh if line.startswith("VmHWM"))
+        return out, hwm / 1024
+    except OSError:
+        out = f()
+        return out, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
+def _batch_row(device, model, rm, spec, params, targets, known, markers_true, force_true, force_col, n, chunk,
+               n_check=20):
+    """The batched reduced chain (`fem_jax.batch`) on the sequence resampled to n frames:
+    forward frames/s after compile, compile time, peak RSS, value and gradient of a
+    mean-squared marker (+ force) loss w.r.t. log E, log s and the n target vectors; errors
+    against the full estimator (cold start, Clarabel) on n_check spread frames."""
+    from fem_jax import batch as bt
+    T = jnp.asarray(_resample(targets, n))
+    Kn = jnp.asarray(_resample(known, n).reshape(n, -1))
+    M = jnp.asarray(_resample(markers_true, n))
+    Fr = None if force_true is None else jnp.asarray(_resample(force_true, n))
+    length = float(np.ptp(np.asarray(model.nodes)[:, 0]))
+    fwd = lambda: jax.block_until_ready(bt.estimate_batch(rm, spec, params, T, Kn, chunk=chunk))
+    t = time.perf_counter()
+    fwd()
+    compile_s = time.perf_counter() - t
+    t = time.perf_counter()
+    res, rss = _peak_rss_mb(fwd)
+    fwd_s = time.perf_counter() - t
+
+    def loss(theta, targets):
+        p = params._replace(E=params.E * jnp.exp(theta[0]), scale=params.scale * jnp.exp(theta[1]))
+        lam, markers, r = bt.differentiable_estimate_batch(rm, spec, p, targets, Kn, chunk=chunk)
+        ok = r.status == inv.CONVERGED
+        term = jnp.sum((markers - M) ** 2, axis=(1, 2)) / length ** 2
+        if Fr is not None:
+            term = term + (lam[:, force_col] - Fr) ** 2 / 5.0 ** 2
+        return jnp.sum(jnp.where(ok, term, 0.0)) / jnp.maximum(jnp.sum(ok), 1)
+
+    vg = jax.jit(jax.value_and_grad(loss, argnums=(0, 1)))
+    theta = jnp.zeros(2)
+    t = time.perf_counter()
+    jax.block_until_ready(vg(theta, T))
+    grad_compile_s = time.perf_counter() - t
+    t = time.perf_counter()
+    (val, (g_theta, g_t)), grad_rss = _peak_rss_mb(lambda: jax.block_until_ready(vg(theta, T)))
+    grad_s = time.perf_counter() - t
+    status = np.asarray(res.status)
+    # against the full model's estimator on spread frames (its own cold start)
+    idx = np.unique(np.linspace(0, n - 1, n_check).round().astype(int))
+    full_spec = dataclasses.replace(spec, qp="clarabel")
+    mk_err, f_err = [], []
+    for k in tqdm(idx, desc="batch vs full", unit="frame", file=sys.stderr):
+        est = inv.estimate(model, full_spec, params, np.asarray(T[k]), np.asarray(Kn[k]))
+        if int(est.status) != inv.CONVERGED or int(status[k]) != inv.CONVERGED:
+            continue
+        mk_err.append(float(np.linalg.norm(np.asarray(est.markers) - np.asarray(res.markers[k]), axis=1).max()))
+        if force_col is not None:
+            f_err.append(abs(float(est.lam[force_col]) - float(res.lam[k, force_col])))
+    row = dict(device=f"{device} (reduced, batched)", batch_frames=n, batch_chunk=chunk,
+               batch_fps=round(n / fwd_s, 1), batch_forward_s=round(fwd_s, 3), batch_compile_s=round(compile_s, 1),
+               batch_peak_rss_mb=round(rss, 1), batch_grad_s=round(grad_s, 3),
+               batch_grad_compile_s=round(grad_compile_s, 1), batch_grad_peak_rss_mb=round(grad_rss, 1),
+               batch_grad_over_forward=round(grad_s / fwd_s, 2),
+               batch_gn_iters_mean=round(float(np.mean(np.asarray(res.iterations))), 2),
+               batch_gn_iters_max=int(np.max(np.asarray(res.iterations))),
+               status_counts={inv.STATUS_NAMES[int(c)]: int((status == c).sum()) for c in np.unique(status)},
+               loss=float(val), grad_log_E=float(g_theta[0]), grad_log_scale=float(g_theta[1]),
+               grad_targets_finite=bool(np.all(np.isfinite(np.asarray(g_t)))),
+               vs_full_frames=len(mk_err),
+               vs_full_markers_max_pct_of_length=round(100 * max(mk_err, default=np.nan) / length, 5),
+               vs_full_markers_mean_pct_of_length=round(100 * float(np.mean(mk_err)) / length, 5) if mk_err else None,
+               n_predictors=int(rm.snap_q.shape[0]))
+    if force_col is not None:
+        row.update(vs_full_force_max_pct_of_5N=round(100 * max(f_err, default=np.nan) / 5.0, 5),
+                   vs_full_force_mean_pct_of_5N=round(100 * float(np.mean(f_err)) / 5.0, 5) if f_err else None)
+    return row
+
+
+def bench_finger(frames, qp, reduced_qp=None, batch_frames=1000, chunk=128):
     model = dv.finger_model()
     p = fj.make_params(model, **dv.FINGER_MATERIAL)
     spec = dv.finger_spec(model, p, pad="x42mm", qp=qp)
@@ -150,12 +253,17 @@ def bench_finger(frames, qp, reduced_qp=None):
             return dict(force_error_pct=round(100 * float(np.mean(np.abs(f - force))) / 5.0, 5),
                         force_vs_full_estimate_pct=round(100 * float(np.max(np.abs(f - f_est))) / 5.0, 5))
 
-        rows.append(_reduced_row("finger", model, dataclasses.replace(spec, qp=reduced_qp), p, targets, known, U_true,
-                                 results, dv.reduced_training("finger", spec), force_err))
+        rspec = dataclasses.replace(spec, qp=reduced_qp)
+        row, rm = _reduced_row("finger", model, rspec, p, targets, known, U_true, results,
+                               dv.reduced_training("finger", spec), force_err)
+        rows.append(row)
+        if batch_frames:
+            markers = np.array([np.asarray(fj.effector_positions(model, U, "markers")) for U in U_true])
+            rows.append(_batch_row("finger", model, rm, rspec, p, targets, known, markers, force, 1, batch_frames, chunk))
     return rows
 
 
-def bench_strip(frames, qp, reduced_qp=None):
+def bench_strip(frames, qp, reduced_qp=None, batch_frames=1000, chunk=128):
     g = dv.StripGeometry()
     extra = (Pad("t50mm", (0.050, g.width / 2, 0.0), (0.0, 0.0, -1.0), g.pad_radius),
              Pad("t100mm", (0.100, g.width / 2, 0.0), (0.0, 0.0, -1.0), g.pad_radius))
@@ -180,8 +288,14 @@ def bench_strip(frames, qp, reduced_qp=None):
     row["profile"] = _profile(model, spec, truth(frames // 4), results[frames // 4].u)
     rows = [row]
     if reduced_qp:
-        rows.append(_reduced_row("strip", model, dataclasses.replace(spec, qp=reduced_qp), p, targets,
-                                 np.zeros((frames, 0)), U_true, results, dv.reduced_training("strip", spec)))
+        rspec = dataclasses.replace(spec, qp=reduced_qp)
+        row, rm = _reduced_row("strip", model, rspec, p, targets, np.zeros((frames, 0)), U_true, results,
+                               dv.reduced_training("strip", spec))
+        rows.append(row)
+        if batch_frames:
+            markers = np.array([np.asarray(fj.effector_positions(model, U, "markers")) for U in U_true])
+            rows.append(_batch_row("strip", model, rm, rspec, p, targets, np.zeros((frames, 0)), markers, None, None,
+                                   batch_frames, chunk))
     return rows
 
 
@@ -193,9 +307,13 @@ def main(argv=None):
     ap.add_argument("--reduced-qp", default="jax", choices=inv.QP_BACKENDS,
                     help="QP backend of the reduced-model rows (Clarabel's host round trip is ~2 ms)")
     ap.add_argument("--no-reduced", action="store_true", help="skip the reduced-model rows")
+    ap.add_argument("--batch-frames", type=int, default=1000,
+                    help="frames of the batched reduced chain's row (the sequence resampled; 0: no batch row)")
+    ap.add_argument("--chunk", type=int, default=128, help="frames vmapped together in the batched chain")
     a = ap.parse_args(argv)
     for device in a.devices:
-        rows = (bench_strip if device == "strip" else bench_finger)(a.frames, a.qp, None if a.no_reduced else a.reduced_qp)
+        rows = (bench_strip if device == "strip" else bench_finger)(a.frames, a.qp, None if a.no_reduced else a.reduced_qp,
+                                                                    a.batch_frames, a.chunk)
         for row in rows:
             print(json.dumps(row), flush=True)
 

@@ -5,7 +5,8 @@ from .mesh import Mesh, MeshError, box_mesh, boundary_faces, check_mesh, embed_p
 from .model import (Model, Pad, Params, build_model, chamber_volume, constraint_length_error, effector_angles,
                     effector_positions, energy, external_forces, full_displacement, internal_forces, make_params, residual,
                     tangent_values, total_length_error)
-from . import estimator, files, inverse, reduced, solver
+from . import batch, estimator, files, inverse, reduced, solver
+from .batch import differentiable_estimate_batch, estimate_batch, implicit_batch
 from .files import atomic_write, write_json
 from .inverse import EstimateResult, InverseSpec, Status, estimate, residual_noise
 from .solver import EquilibriumResult, NewtonOptions, equilibrium, scale_loads, solve_full, validate_params

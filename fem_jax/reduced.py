@@ -29,6 +29,7 @@ full model is measured (`experiments.bench_estimate`), not assumed.
 """
 from __future__ import annotations
 
+import dataclasses
 import sys
 from dataclasses import dataclass, field
 from functools import partial
@@ -75,6 +76,10 @@ class ReducedModel:
     pad_r: jax.Array        # (n_pads, r) projected unit pad loads [N]
     grav_r: jax.Array       # (3, r) projected nodal volumes per axis [m^3]
     eff_V: dict             # point-set name -> (k, n_en, 3, r) basis at each point's element
+    snap_q: jax.Array       # (k, r) reduced equilibria: `fem_jax.batch`'s predictors (`with_predictors`)
+    snap_lam: jax.Array     # (k, n_act) their actuation [Pa, N] in the training spec's order
+    snap_dq: jax.Array      # (k, r, n_act) their sensitivities dq/dlam [1/Pa, 1/N]
+    snap_material: jax.Array  # (2,) (E [Pa], scale [-]) they were computed at
     static: ReducedStatic = field(metadata=dict(static=True))
 
     def estimate_frame(self, spec: est.InverseSpec, params: Params, target, known_values, u0, lam0) -> est.EstimateResult:
@@ -113,7 +118,8 @@ def _volume_tensors(model: Model, V: np.ndarray):
 def assemble_reduced(model: Model, V, points, point_w, static: ReducedStatic) -> ReducedModel:
     """The ReducedModel of basis V (n_free, r) keeping quadrature points `points` (indices into
     the element-major n_el x n_q points) at ECSW weights point_w (weight 1 everywhere
-    reproduces the full model's projection exactly)."""
+    reproduces the full model's projection exactly). It keeps no predictors for the batched
+    estimator (`with_predictors` adds them)."""
     V = np.asarray(V, float)
     r = V.shape[1]
     B = _full_basis(model, V)
@@ -134,7 +140,9 @@ def assemble_reduced(model: Model, V, points, point_w, static: ReducedStatic) ->
         bar_V=jnp.asarray(B[dof_indices(bars)] if len(bars) else np.zeros((0, 6, r))),
         pad_r=jnp.asarray(pad_load @ B), grav_r=jnp.asarray(grav @ B),
         eff_V={name: jnp.asarray(B[dof_indices(cells[np.asarray(e)])].reshape(len(e), -1, 3, r))
-               for name, (e, _, _) in model.effectors.items()}, static=static)
+               for name, (e, _, _) in model.effectors.items()},
+        snap_q=jnp.zeros((0, r)), snap_lam=jnp.zeros((0, 0)), snap_dq=jnp.zeros((0, r, 0)),
+        snap_material=jnp.ones(2), static=static)
 
 
 # ---------------------------------------------------------------- energy, residual, tangent
@@ -150,8 +158,9 @@ def _gp_F(gp_B, q):
     return jnp.eye(3) + (gp_B.reshape(-1, r) @ q).reshape(g, 3, 3)  # 2-D product: XLA's batched one is slow
 
 
-def _rest_energy(rm: ReducedModel, q: jax.Array, params: Params) -> jax.Array:
-    """Pi_r without the body's strain energy: chamber pressure, layer, dead loads [J]."""
+def load_energy(rm: ReducedModel, q: jax.Array, params: Params) -> jax.Array:
+    """Pi_r without the body's strain energy: chamber pressure, constraint layer, dead loads [J]
+    (the terms the actuators enter)."""
     e = -params.forces @ (rm.pad_r @ q) - params.density * params.gravity @ (rm.grav_r @ q)
     dv = rm.vol_1 @ q + q @ rm.vol_2 @ q + jnp.einsum("ijk,i,j,k->", rm.vol_3, q, q, q)
     e = e - params.scale * params.pressure * dv
@@ -165,7 +174,7 @@ def reduced_energy(rm: ReducedModel, q: jax.Array, params: Params) -> jax.Array:
     """Pi_r(q) [J] of the reduced coordinates q (r,)."""
     psi = jax.vmap(energy_density, in_axes=(None, 0, None, None))(
         rm.full.static.material, _gp_F(rm.gp_B, q), params.E, params.nu)
-    return params.scale * jnp.dot(rm.gp_w, psi) + _rest_energy(rm, q, params)
+    return params.scale * jnp.dot(rm.gp_w, psi) + load_energy(rm, q, params)
 
 
 def reduced_residual(rm: ReducedModel, q: jax.Array, params: Params) -> jax.Array:
@@ -173,7 +182,7 @@ def reduced_residual(rm: ReducedModel, q: jax.Array, params: Params) -> jax.Arra
     gradient."""
     P = jax.vmap(first_piola, in_axes=(None, 0, None, None))(rm.full.static.material, _gp_F(rm.gp_B, q), params.E, params.nu)
     body = rm.gp_B.reshape(-1, q.shape[0]).T @ (rm.gp_w[:, None, None] * P).reshape(-1)
-    return params.scale * body + jax.grad(_rest_energy, argnums=1)(rm, q, params)
+    return params.scale * body + jax.grad(load_energy, argnums=1)(rm, q, params)
 
 
 def _project(Vloc, H):
@@ -250,8 +259,8 @@ def sample_actuation(spec: est.InverseSpec, n: int, fraction: float = 1.0, seed:
 
 
 def _snapshots(model: Model, spec: est.InverseSpec, params: Params, samples: np.ndarray, progress: bool):
-    """Full-order equilibria (k, n_free) and sensitivities du/dlam (k, n_free, n_act) at the
-    samples (each warm-started from the nearest solved one)."""
+    """Full-order equilibria (k, n_free), sensitivities du/dlam (k, n_free, n_act) and the
+    samples (k, n_act) they solved (each warm-started from the nearest solved one)."""
     from tqdm import tqdm
     U, X, solved = [], [], []
     response = jax.jit(lambda p, u: inv.effector_response(model, spec, p, u)[2])
@@ -268,7 +277,7 @@ def _snapshots(model: Model, spec: est.InverseSpec, params: Params, samples: np.
         solved.append(lam)
     if len(U) < 2:
         raise RuntimeError(f"reduced model: only {len(U)} of {len(samples)} training samples converged")
-    return np.array(U), np.array(X)
+    return np.array(U), np.array(X), np.array(solved)
 
 
 def _point_forces(model: Model, params: Params, B: np.ndarray, Q: np.ndarray) -> np.ndarray:
@@ -294,21 +303,23 @@ def _stack_scaled(g):
 
 def build_reduced(model: Model, spec: est.InverseSpec, params: Params, n_samples: int = 48,
                   fraction: float = 1.0, pod_tol: float = 1e-4, ecsw_tol: float = 1e-3, seed: int = 0,
-                  samples: np.ndarray | None = None, progress: bool = True) -> ReducedModel:
+                  samples: np.ndarray | None = None, n_predictors: int = 256, progress: bool = True) -> ReducedModel:
     """Train a reduced model for the inverse problem `spec` at the material of `params`.
 
     samples: (k, n_act) actuation values to train on, e.g. a recording's (default:
     `sample_actuation` of n_samples at `fraction` of the box); samples whose full-order
     equilibrium does not converge are skipped; pod_tol: relative projection error of the
     snapshots (states and unit-normalised sensitivities) the basis must reach [-]; ecsw_tol:
-    relative error of the fitted reduced internal forces on the training states [-].
+    relative error of the fitted reduced internal forces on the training states [-];
+    n_predictors: further samples (same box) whose reduced equilibria, with the training
+    samples', are kept as the batched estimator's predictors (`with_predictors`).
     """
     if samples is None:
         samples = sample_actuation(spec, n_samples, fraction, seed)
     samples = np.asarray(samples, float)
     if samples.ndim != 2 or samples.shape[1] != spec.n:
         raise ValueError(f"samples must have shape (k, {spec.n}) for actuators {spec.actuators}, got {samples.shape}")
-    U, X = _snapshots(model, spec, params, samples, progress)
+    U, X, solved = _snapshots(model, spec, params, samples, progress)
     cols = np.concatenate([U, X.transpose(0, 2, 1).reshape(-1, U.shape[1])])
     norms = np.linalg.norm(cols, axis=1)
     cols = cols[norms > 0] / norms[norms > 0, None]
@@ -322,7 +333,37 @@ def build_reduced(model: Model, spec: est.InverseSpec, params: Params, n_samples
     static = ReducedStatic(n_modes=r, n_points=len(points), pod_error=float(tail[r - 1]),
                            ecsw_error=ecsw_err, n_snapshots=len(U),
                            info=dict(samples=len(samples), converged=len(U), singular_values=sv[:r + 5].tolist()))
-    return assemble_reduced(model, V, points, point_w, static)
+    rm = assemble_reduced(model, V, points, point_w, static)
+    extra = sample_actuation(spec, n_predictors, fraction, seed + 1) if n_predictors else np.zeros((0, spec.n))
+    return with_predictors(rm, spec, params, np.concatenate([samples, extra]), progress)
+
+
+def with_predictors(rm: ReducedModel, spec: est.InverseSpec, params: Params, samples: np.ndarray,
+                    progress: bool = False) -> ReducedModel:
+    """rm with reduced equilibria and their sensitivities dq/dlam at the actuation samples
+    (k, n_act) [Pa, N] (params' material) kept as the batched estimator's predictors
+    (`fem_jax.batch`); samples whose reduced equilibrium does not converge are skipped. Each
+    solve is warm-started from the nearest solved sample."""
+    from tqdm import tqdm
+    samples = np.asarray(samples, float)
+    response = jax.jit(lambda p, q: reduced_response(rm, spec, p, q)[2])
+    span = np.maximum(np.asarray(spec.upper) - np.asarray(spec.lower), 1e-300)
+    Q, X, solved = [], [], []
+    for lam in tqdm(samples, desc="reduced model: predictors", unit="solve", disable=not progress, file=sys.stderr):
+        p = est.with_actuation(rm.full, spec, params, jnp.asarray(lam))
+        q0 = Q[int(np.argmin([np.linalg.norm((lam - s) / span) for s in solved]))] if solved else None
+        res = reduced_equilibrium(rm, p, q0)
+        if not bool(res.converged) and q0 is not None:
+            res = reduced_equilibrium(rm, p)
+        if bool(res.converged):
+            Q.append(np.asarray(res.u))
+            X.append(np.asarray(response(p, res.u)))
+            solved.append(lam)
+    r = rm.V.shape[1]
+    return dataclasses.replace(rm, snap_q=jnp.asarray(np.array(Q).reshape(-1, r)),
+                               snap_lam=jnp.asarray(np.array(solved).reshape(-1, spec.n)),
+                               snap_dq=jnp.asarray(np.array(X).reshape(-1, r, spec.n)),
+                               snap_material=jnp.asarray([float(params.E), float(params.scale)]))
 
 
 # ---------------------------------------------------------------- the estimator on the reduced model
@@ -339,12 +380,17 @@ def reduced_readout(rm: ReducedModel, spec: est.InverseSpec, q: jax.Array) -> ja
     return est.readout_local(rm.full, spec, effector_displacements(rm, q, spec.effector))
 
 
+def actuation_rhs(rm: ReducedModel, spec: est.InverseSpec, params: Params, q: jax.Array) -> jax.Array:
+    """dr/dlam (r, n_act) at q [N/Pa, N/N]: the actuators enter only the load terms, so this
+    differentiates those alone."""
+    lam0 = est.actuation_of(rm.full, spec, params)
+    return jax.jacfwd(lambda l: jax.grad(load_energy, argnums=1)(rm, q, est.with_actuation(rm.full, spec, params, l)))(lam0)
+
+
 def reduced_response(rm: ReducedModel, spec: est.InverseSpec, params: Params, q: jax.Array):
     """(readout (m,), W (m, n_act), dq/dlam (r, n_act), K_r (r, r)) at a reduced equilibrium q.
     The actuators enter only the non-body terms, so dr/dlam differentiates those alone."""
-    lam0 = est.actuation_of(rm.full, spec, params)
-    dr = jax.jacfwd(lambda l: jax.grad(_rest_energy, argnums=1)(
-        rm, q, est.with_actuation(rm.full, spec, params, l)))(lam0)
+    dr = actuation_rhs(rm, spec, params, q)
     K = reduced_tangent(rm, q, params)
     Xq = -jnp.linalg.solve(K, dr)
     J = jax.jacfwd(lambda z: reduced_readout(rm, spec, z))(q)  # (m, r): r is small
@@ -365,7 +411,7 @@ def estimate_reduced_jit(rm: ReducedModel, spec: est.InverseSpec, params: Params
         # loop if they stall, then from rest
         p = est.with_actuation(model, spec, params, lam)
         # ||f_ext||: the body's forces vanish at q = 0, the other terms' gradient is cheap
-        tol = opts.rtol * jnp.linalg.norm(jax.grad(_rest_energy, argnums=1)(rm, jnp.zeros_like(q), p))
+        tol = opts.rtol * jnp.linalg.norm(jax.grad(load_energy, argnums=1)(rm, jnp.zeros_like(q), p))
         q, rn = est.local_steps(lambda z: reduced_residual(rm, z, p),
                                 lambda z, r: jnp.linalg.solve(reduced_tangent(rm, z, p), r), q, tol)
         res = jax.lax.cond(rn <= tol, lambda: fsolver.EquilibriumResult(q, 0, rn, True, 1.0),
