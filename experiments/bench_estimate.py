@@ -25,7 +25,8 @@ frames): batch_fps (forward, after compile), batch_compile_s, batch_peak_rss_mb 
 peak resident memory during the call), batch_grad_s (value and gradient of the mean-squared
 marker (+ force / 5 N) loss over the converged frames w.r.t. log E, log s and every target
 vector), and its markers' / force's distance to the full estimator's on 20 spread frames (% of
-the length, % of 5 N).
+the length, % of 5 N). With XLA_FLAGS=--xla_force_host_platform_device_count=2 the batch is
+sharded over two CPU devices (`jax_devices` in the row), one per core.
 """
 from __future__ import annotations
 
@@ -167,6 +168,7 @@ def _batch_row(device, model, rm, spec, params, targets, known, markers_true, fo
     mean-squared marker (+ force) loss w.r.t. log E, log s and the n target vectors; errors
     against the full estimator (cold start, Clarabel) on n_check spread frames."""
     from fem_jax import batch as bt
+    chunk = bt.DEFAULT_CHUNK if chunk is None else chunk
     T = jnp.asarray(_resample(targets, n))
     Kn = jnp.asarray(_resample(known, n).reshape(n, -1))
     M = jnp.asarray(_resample(markers_true, n))
@@ -209,7 +211,7 @@ def _batch_row(device, model, rm, spec, params, targets, known, markers_true, fo
         mk_err.append(float(np.linalg.norm(np.asarray(est.markers) - np.asarray(res.markers[k]), axis=1).max()))
         if force_col is not None:
             f_err.append(abs(float(est.lam[force_col]) - float(res.lam[k, force_col])))
-    row = dict(device=f"{device} (reduced, batched)", batch_frames=n, batch_chunk=chunk,
+    row = dict(device=f"{device} (reduced, batched)", batch_frames=n, batch_chunk=chunk, jax_devices=len(jax.devices()),
                batch_fps=round(n / fwd_s, 1), batch_forward_s=round(fwd_s, 3), batch_compile_s=round(compile_s, 1),
                batch_peak_rss_mb=round(rss, 1), batch_grad_s=round(grad_s, 3),
                batch_grad_compile_s=round(grad_compile_s, 1), batch_grad_peak_rss_mb=round(grad_rss, 1),
@@ -229,7 +231,7 @@ def _batch_row(device, model, rm, spec, params, targets, known, markers_true, fo
     return row
 
 
-def bench_finger(frames, qp, reduced_qp=None, batch_frames=1000, chunk=128):
+def bench_finger(frames, qp, reduced_qp=None, batch_frames=1000, chunk=None):
     model = dv.finger_model()
     p = fj.make_params(model, **dv.FINGER_MATERIAL)
     spec = dv.finger_spec(model, p, pad="x42mm", qp=qp)
@@ -263,7 +265,7 @@ def bench_finger(frames, qp, reduced_qp=None, batch_frames=1000, chunk=128):
     return rows
 
 
-def bench_strip(frames, qp, reduced_qp=None, batch_frames=1000, chunk=128):
+def bench_strip(frames, qp, reduced_qp=None, batch_frames=1000, chunk=None):
     g = dv.StripGeometry()
     extra = (Pad("t50mm", (0.050, g.width / 2, 0.0), (0.0, 0.0, -1.0), g.pad_radius),
              Pad("t100mm", (0.100, g.width / 2, 0.0), (0.0, 0.0, -1.0), g.pad_radius))
@@ -309,7 +311,8 @@ def main(argv=None):
     ap.add_argument("--no-reduced", action="store_true", help="skip the reduced-model rows")
     ap.add_argument("--batch-frames", type=int, default=1000,
                     help="frames of the batched reduced chain's row (the sequence resampled; 0: no batch row)")
-    ap.add_argument("--chunk", type=int, default=128, help="frames vmapped together in the batched chain")
+    ap.add_argument("--chunk", type=int, default=None,
+                    help="frames vmapped together in the batched chain (default fem_jax.batch.DEFAULT_CHUNK)")
     a = ap.parse_args(argv)
     for device in a.devices:
         rows = (bench_strip if device == "strip" else bench_finger)(a.frames, a.qp, None if a.no_reduced else a.reduced_qp,

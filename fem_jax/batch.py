@@ -15,16 +15,18 @@ the linear response (whose first step stretches the strip and bulges the finger'
 tens of mm).
 
 Fixed work per iteration (under vmap a `lax.cond` runs both branches, so nothing here falls
-back to a load-stepped solve): a Gauss-Newton iteration assembles and factorises one reduced
-tangent at the predicted state, re-equilibrates by `CHORD_STEPS` steps on it (a Newton step,
-then chord steps; each halved while it does not reduce ||r||), takes W = J K^-1 H^T from the
-same factorisation and solves the QP by a fixed number of primal-dual active-set iterations
-(`solve_box_qp_pdas`; exact where it reports success, as its KKT check says); the next state is the
-first-order prediction at the new actuation. A frame whose steps have not reached equilibrium
-keeps its actuation, and its next iteration starts again from a fresh tangent. Frames stop (masked: their state no longer changes)
-when converged or failed; a chunk's loop ends when all its frames have. A frame that did not
-converge keeps a non-CONVERGED `inverse.Status`; a converged one whose effector residual RMS
-exceeds spec.poor_fit_factor x spec.noise is POOR_FIT, as in `inverse.gauss_newton`.
+back to a load-stepped solve): a Gauss-Newton iteration re-equilibrates the predicted state
+by spec.batch_steps = (Newton, chord) steps (`equilibrium_steps`; each halved while it
+lowers neither ||r|| nor the energy), takes W = J K^-1 H^T from the last factorised tangent
+and solves the QP by a fixed number of primal-dual active-set iterations
+(`solve_box_qp_pdas`; exact where it reports success, as its KKT check says); the next state
+is the first-order prediction at the new actuation. A frame whose prediction did not reach
+equilibrium backs off: half its step in lambda from its last equilibrium (a damped
+Gauss-Newton: the prediction's error is second order in the step). Frames stop (masked:
+their state no longer changes) when converged or failed; a chunk's loop ends when all its
+frames have. A frame that did not converge keeps a non-CONVERGED `estimator.Status`; a
+converged one whose effector residual RMS exceeds spec.poor_fit_factor x spec.noise is
+POOR_FIT, as in `estimator.gauss_newton`.
 
 Implicit derivatives (`implicit_batch`): from the converged point's optimality conditions,
 never through the iterations. The reduced equilibrium r(q; lambda, theta) = 0 gives
@@ -50,8 +52,14 @@ from .model import Params, embedded_positions
 from .reduced import (ReducedModel, actuation_rhs, effector_displacements, load_energy, reduced_energy,
                       reduced_readout, reduced_residual, reduced_tangent)
 
-CHORD_STEPS = 3  # chord steps per Gauss-Newton iteration (a residual and an r x r back-solve each)
-DEFAULT_CHUNK = 128  # frames vmapped together: bounds the peak memory of a batch
+# frames vmapped together. On this project's 2-core CPU vmapping frames does not pay: a
+# frame's work is the reduced tangent's arithmetic and memory traffic, and a chunk's loop runs
+# until its slowest frame stops (measured, README): strip 1,500 frames/s at 1 a chunk, 1,100 at
+# 8-128; finger 245 at 1, 40 at 16. On an accelerator raise it
+DEFAULT_CHUNK = 1
+# XLA's CPU runtime (jax 0.10.2) deadlocks in the reverse pass of `implicit_batch` at 128
+# frames a chunk (100 works): the implicit pass never vmaps more than this
+MAX_IMPLICIT_CHUNK = 64
 _RUNNING = -1
 
 
@@ -68,12 +76,17 @@ class SnapshotTable(NamedTuple):
 
 
 class FrameState(NamedTuple):
-    """One frame's Gauss-Newton state: q (r,) state (the predicted one while running, the
-    equilibrium once stopped), lam (n_act,) [Pa, N], iterations, status (-1 while running,
-    else an `inverse.Status`), e (m,) the effector residual at the last equilibrium [rad or m]."""
+    """One frame's Gauss-Newton state: q (r,) the state to equilibrate next (a prediction
+    while running, the equilibrium once stopped) at lam (n_act,) [Pa, N]; q_eq, lam_eq, X_eq
+    (r, n_act) the last equilibrium reached and its dq/dlam, which a step that fails to
+    equilibrate backs towards; iterations; status (-1 while running, else a
+    `estimator.Status`); e (m,) the effector residual at the last equilibrium [rad or m]."""
 
     q: jax.Array
     lam: jax.Array
+    q_eq: jax.Array
+    lam_eq: jax.Array
+    X_eq: jax.Array
     iterations: jax.Array
     status: jax.Array
     e: jax.Array
@@ -107,16 +120,15 @@ def snapshot_table(rm: ReducedModel, spec: est.InverseSpec, params: Params) -> S
 
 
 def predict(table: SnapshotTable, spec: est.InverseSpec, target, known_values):
-    """(q0 (r,), lam0 (n_act,)): the snapshot whose first-order readout with the known
-    actuators at known_values is nearest target, moved to them to first order. The size of
-    that move counts against a snapshot too: its second-order error is the predictor's."""
+    """(j, lam (n_act,)): the snapshot whose first-order readout with the known actuators at
+    known_values is nearest target (the size of that move counts against a snapshot too: its
+    second-order error is the predictor's), and its actuation with the known actuators moved."""
     idx = np.flatnonzero(np.array(spec.known))
     lam = table.lam.at[:, idx].set(known_values)
-    dlam = lam - table.lam  # non-zero on the known actuators only
-    move = jnp.einsum("kmn,kn->km", table.W, dlam)
+    move = jnp.einsum("kmn,kn->km", table.W, lam - table.lam)  # non-zero on the known actuators only
     dist = jnp.linalg.norm(table.readout + move - target, axis=1) + jnp.linalg.norm(move, axis=1)
     j = jnp.argmin(dist)
-    return table.q[j] + table.dq[j] @ dlam[j], lam[j]
+    return j, lam[j]
 
 
 # ---------------------------------------------------------------- one frame
@@ -160,25 +172,36 @@ def solve_box_qp_pdas(P, q, lb, ub, iters: int | None = None):
     return jnp.clip(x, lb, ub), ok
 
 
-def chord_steps(rm: ReducedModel, params: Params, q, lu, steps: int = CHORD_STEPS):
-    """`steps` chord steps q <- q - alpha K0^-1 r(q) on the factorised tangent lu = (LU, piv):
-    a step is taken if it lowers the energy or ||r|| (far from equilibrium the slender strip's
-    residual norm grows along a good Newton step; near it the energy's change is round-off),
-    else alpha halves -- a fixed amount of work, for vmap. Returns (q, ||r(q)||)."""
+def equilibrium_steps(rm: ReducedModel, params: Params, q, tol, max_steps: int, tangent: str):
+    """Steps q <- q - alpha K^-1 r(q) from the predicted state q until ||r|| <= tol or
+    max_steps: on a fresh tangent each (tangent "newton") or on the one at the prediction
+    ("chord": a residual and a back-solve a step). A step is taken if it lowers the energy or
+    ||r|| (far from equilibrium the slender strip's residual norm grows along a good Newton
+    step; near it the energy's change is round-off), else alpha halves. Chord steps stall on
+    the slender strip far from equilibrium (its tangent turns with the rotation); on the
+    finger, whose tangent costs ~1 ms at 28 modes and 368 points, they can save time.
+    Under vmap the loop runs until the chunk's last frame stops (the others' state is kept).
+    Returns (q, ||r(q)||, the last factorised tangent (LU, piv): at q itself for "newton")."""
+    if tangent not in ("newton", "chord"):
+        raise ValueError(f"unknown tangent update {tangent!r}; 'newton' or 'chord'")
     energy = lambda z: reduced_energy(rm, z, params)
+    factor = lambda z: lu_factor(reduced_tangent(rm, z, params))
 
-    def body(_, c):
-        q, r, rn, en, alpha = c
+    def body(c):
+        q, r, rn, en, alpha, lu, k = c
         qn = q - alpha * lu_solve(lu, r)
         rr, enn = reduced_residual(rm, qn, params), energy(qn)
         rnn = jnp.linalg.norm(rr)
         better = jnp.isfinite(rnn) & jnp.isfinite(enn) & ((rnn < rn) | (enn < en))  # False for NaN
-        return (jnp.where(better, qn, q), jnp.where(better, rr, r), jnp.where(better, rnn, rn),
-                jnp.where(better, enn, en), jnp.where(better, 1.0, 0.5 * alpha))
+        q, r, rn, en = (jnp.where(better, a, b) for a, b in ((qn, q), (rr, r), (rnn, rn), (enn, en)))
+        if tangent == "newton":
+            lu = factor(q)
+        return q, r, rn, en, jnp.where(better, 1.0, 0.5 * alpha), lu, k + 1
 
     r = reduced_residual(rm, q, params)
-    q, _, rn, _, _ = jax.lax.fori_loop(0, steps, body, (q, r, jnp.linalg.norm(r), energy(q), jnp.ones((), q.dtype)))
-    return q, rn
+    init = (q, r, jnp.linalg.norm(r), energy(q), jnp.ones((), q.dtype), factor(q), 0)
+    q, _, rn, _, _, lu, _ = jax.lax.while_loop(lambda c: (c[2] > tol) & (c[6] < max_steps), body, init)
+    return q, rn, lu
 
 
 def _equilibrium_tol(rm, spec, params, load_floor):
@@ -187,22 +210,29 @@ def _equilibrium_tol(rm, spec, params, load_floor):
     return spec.newton.rtol * jnp.maximum(f_ext, load_floor)
 
 
+def qp_step(spec, S, W, e, lam, lb, ub):
+    """(lam_qp (n_act,), ok): the Gauss-Newton step's box QP at actuation lam with effector
+    residual e (m,) and W (m, n_act), known actuators exactly at their values."""
+    P, qv = est.qp_objective_terms(spec, W, e, lam, S)
+    lam_qp, ok = solve_box_qp_pdas(P, qv, lb, ub)
+    return jnp.where(np.array(spec.known), lb, lam_qp), ok
+
+
 def gn_step(rm, spec, params, S, target, lb, ub, tol, load_floor, s: FrameState) -> FrameState:
     """One Gauss-Newton iteration of a frame (see the module docstring)."""
     known = np.array(spec.known)
     p = est.with_actuation(rm.full, spec, params, s.lam)
-    lu = lu_factor(reduced_tangent(rm, s.q, p))
-    q, rn = chord_steps(rm, p, s.q, lu)
-    eq_ok = rn <= _equilibrium_tol(rm, spec, p, load_floor)
-    # W on the tangent at the prediction: off by O(|q - s.q|), which vanishes at the fixed
-    # point, so the converged point is the exact one (its last correction is below tolerance)
+    eq_tol = _equilibrium_tol(rm, spec, p, load_floor)
+    q, rn, lu = equilibrium_steps(rm, p, s.q, eq_tol, *spec.batch_steps)
+    eq_ok = rn <= eq_tol
+    # W on the last factorised tangent (at q itself for Newton steps; for chord steps off by
+    # O(|q - prediction|), which vanishes at the fixed point, so the converged point is the
+    # exact one: its last correction is below tolerance)
     Xq = -lu_solve(lu, actuation_rhs(rm, spec, p, q))
     read = lambda z: reduced_readout(rm, spec, z)
     e = read(q) - target
     W = jax.jacfwd(read)(q) @ Xq
-    P, qv = est.qp_objective_terms(spec, W, e, s.lam, S)
-    lam_qp, ok = solve_box_qp_pdas(P, qv, lb, ub)
-    lam_qp = jnp.where(known, lb, lam_qp)
+    lam_qp, ok = qp_step(spec, S, W, e, s.lam, lb, ub)
     step = jnp.linalg.norm(W @ (lam_qp - s.lam))
     last = s.iterations + 1 >= spec.max_gn_iters
     status = jnp.where(~jnp.isfinite(rn), est.EQUILIBRIUM_FAILED,
@@ -210,11 +240,19 @@ def gn_step(rm, spec, params, S, target, lb, ub, tol, load_floor, s: FrameState)
                                  jnp.where(~ok, est.QP_FAILED,
                                            jnp.where(step <= tol, est.CONVERGED,
                                                      jnp.where(last, est.MAX_ITERATIONS, _RUNNING)))))
-    # only a frame in equilibrium takes the QP step; the next equilibrium starts from the
-    # first-order prediction (a frame out of equilibrium keeps lam: Newton again from q)
+    # a frame in equilibrium takes the QP step from there and predicts the next state to first
+    # order; one whose prediction did not equilibrate backs off: half its last step in lam
+    # from the last equilibrium (the prediction's error is second order in the step), or, with
+    # no step to halve (the predictor itself), more Newton from where the steps stopped
     take = eq_ok & (status == _RUNNING)
-    dlam = jnp.where(take, lam_qp - s.lam, 0.0)
-    return FrameState(q + Xq @ dlam, s.lam + dlam, s.iterations + 1, status, e)
+    back = ~eq_ok & (status == _RUNNING)
+    half = s.lam_eq + 0.5 * (s.lam - s.lam_eq)
+    can_halve = jnp.any(s.lam != s.lam_eq)
+    lam_next = jnp.where(take, lam_qp, jnp.where(back, half, s.lam))
+    q_next = jnp.where(take, q + Xq @ (lam_qp - s.lam),
+                       jnp.where(back & can_halve, s.q_eq + s.X_eq @ (half - s.lam_eq), q))
+    return FrameState(q_next, lam_next, jnp.where(take, q, s.q_eq), jnp.where(take, s.lam, s.lam_eq),
+                      jnp.where(take, Xq, s.X_eq), s.iterations + 1, status, e)
 
 
 def estimate_frame(rm: ReducedModel, spec: est.InverseSpec, params: Params, S, table: SnapshotTable, rest,
@@ -227,9 +265,16 @@ def estimate_frame(rm: ReducedModel, spec: est.InverseSpec, params: Params, S, t
     in_range = (jnp.all(jnp.isfinite(target)) & jnp.all(jnp.isfinite(known_values))
                 & jnp.all((known_values >= jnp.asarray(spec.lower)[known]) & (known_values <= jnp.asarray(spec.upper)[known])))
     tol = spec.gn_rtol * (jnp.linalg.norm(target - rest) + 1e-9)
-    q0, lam0 = predict(table, spec, target, known_values)
-    init = FrameState(q0, jnp.clip(lam0, lb, ub), jnp.zeros((), jnp.int32),
-                      jnp.where(in_range, _RUNNING, est.BAD_INPUT), jnp.full(rest.shape, jnp.nan))
+    j, lam0 = predict(table, spec, target, known_values)
+    lam0 = jnp.clip(lam0, lb, ub)
+    # the first Gauss-Newton step from the table: the snapshot is an equilibrium whose readout
+    # and W are known, so the first QP needs no solve (its first-order move to lam0 included)
+    d0 = lam0 - table.lam[j]
+    lam1, ok = qp_step(spec, S, table.W[j], table.readout[j] + table.W[j] @ d0 - target, lam0, lb, ub)
+    lam1 = jnp.where(ok, lam1, lam0)
+    init = FrameState(table.q[j] + table.dq[j] @ (lam1 - table.lam[j]), lam1, table.q[j], table.lam[j], table.dq[j],
+                      jnp.ones((), jnp.int32), jnp.where(in_range, _RUNNING, est.BAD_INPUT),
+                      jnp.full(rest.shape, jnp.nan))
     step = partial(gn_step, rm, spec, params, S, target, lb, ub, tol, load_floor)
     s = jax.lax.while_loop(lambda s: s.status == _RUNNING, step, init)
     poor = jnp.sqrt(jnp.mean(s.e ** 2)) > spec.poor_fit_factor * spec.noise
@@ -240,17 +285,31 @@ def estimate_frame(rm: ReducedModel, spec: est.InverseSpec, params: Params, S, t
 
 
 def _chunked(fn, chunk: int, *arrays, remat: bool = False):
-    """fn vmapped over chunks of `chunk` frames of arrays (T, ...) by lax.map (the last chunk
-    padded with copies of the first frame); outputs (T, ...). remat: recompute each chunk in
-    the reverse pass instead of storing its intermediates."""
+    """fn over the frames of arrays (T, ...): vmapped over chunks of `chunk` frames by lax.map
+    (the last chunk padded with copies of the first frame), and, when JAX sees several
+    devices, the frames sharded over them (`jax.shard_map` over a one-axis mesh "frames"; each
+    device maps its own chunks). Outputs (T, ...). remat: recompute each chunk in the reverse
+    pass instead of storing its intermediates (memory: one chunk's)."""
     T = arrays[0].shape[0]
-    chunk = max(1, min(chunk, T))
-    n = -(-T // chunk)
-    pad = n * chunk - T
-    xs = [jnp.concatenate([a, jnp.repeat(a[:1], pad, axis=0)]).reshape((n, chunk) + a.shape[1:]) for a in arrays]
+    devices = jax.devices()
+    n_dev = len(devices) if T >= len(devices) else 1
+    per_dev = -(-T // n_dev)
+    chunk = max(1, min(chunk, per_dev))
+    n = -(-per_dev // chunk)
+    pad = n_dev * n * chunk - T
+    xs = [jnp.concatenate([a, jnp.repeat(a[:1], pad, axis=0)]) for a in arrays]
     body = lambda c: jax.vmap(fn)(*c)
-    out = jax.lax.map(jax.checkpoint(body) if remat else body, tuple(xs))
-    return jax.tree_util.tree_map(lambda y: y.reshape((n * chunk,) + y.shape[2:])[:T], out)
+    body = jax.checkpoint(body) if remat else body
+
+    def local(*a):  # one device's frames (per_dev padded to n chunks)
+        out = jax.lax.map(body, tuple(x.reshape((n, chunk) + x.shape[1:]) for x in a))
+        return jax.tree_util.tree_map(lambda y: y.reshape((n * chunk,) + y.shape[2:]), out)
+
+    if n_dev > 1:
+        spec = jax.sharding.PartitionSpec("frames")
+        local = jax.shard_map(local, mesh=jax.sharding.Mesh(np.array(devices[:n_dev]), ("frames",)),
+                              in_specs=spec, out_specs=spec, check_vma=False)
+    return jax.tree_util.tree_map(lambda y: y[:T], local(*xs))
 
 
 def _load_floor(rm, spec, params):
@@ -379,7 +438,7 @@ def implicit_batch(rm: ReducedModel, spec: est.InverseSpec, params: Params, targ
     q_star = result.u @ rm.V  # V orthonormal: u = V q
     ok = result.status == est.CONVERGED
     frame = lambda t, kv, q, lam, o: implicit_frame(rm, spec, params, t, kv, q, lam, o)
-    return _chunked(frame, chunk, targets, known_values, q_star, result.lam, ok, remat=True)
+    return _chunked(frame, min(chunk, MAX_IMPLICIT_CHUNK), targets, known_values, q_star, result.lam, ok, remat=True)
 
 
 def differentiable_estimate_batch(rm: ReducedModel, spec: est.InverseSpec, params: Params, targets, known_values,

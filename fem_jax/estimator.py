@@ -81,6 +81,8 @@ class InverseSpec:
     exceeds poor_fit_factor x noise is POOR_FIT.
     gn_rtol: converged when the predicted effector change of a step is below gn_rtol x
     (||target - rest readout|| + 1e-9); max_gn_iters; qp: backend name.
+    batch_steps: (at most how many steps, "newton" or "chord") of the batched estimator's
+    re-equilibration per Gauss-Newton iteration (`batch.equilibrium_steps`).
     """
 
     actuators: tuple
@@ -98,6 +100,7 @@ class InverseSpec:
     max_gn_iters: int = 20
     qp: str = "clarabel"
     newton: fsolver.NewtonOptions = fsolver.NewtonOptions()
+    batch_steps: tuple = (4, "newton")
 
     @property
     def n(self) -> int:

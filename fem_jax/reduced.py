@@ -311,8 +311,9 @@ def build_reduced(model: Model, spec: est.InverseSpec, params: Params, n_samples
     equilibrium does not converge are skipped; pod_tol: relative projection error of the
     snapshots (states and unit-normalised sensitivities) the basis must reach [-]; ecsw_tol:
     relative error of the fitted reduced internal forces on the training states [-];
-    n_predictors: further samples (same box) whose reduced equilibria, with the training
-    samples', are kept as the batched estimator's predictors (`with_predictors`).
+    n_predictors: further samples whose reduced equilibria, with rest's and the training
+    samples', are kept as the batched estimator's predictors (`with_predictors`): a quarter
+    each in the box scaled by 1/8, 1/4, 1/2 and 1 about zero load (`predictor_samples`).
     """
     if samples is None:
         samples = sample_actuation(spec, n_samples, fraction, seed)
@@ -334,8 +335,19 @@ def build_reduced(model: Model, spec: est.InverseSpec, params: Params, n_samples
                            ecsw_error=ecsw_err, n_snapshots=len(U),
                            info=dict(samples=len(samples), converged=len(U), singular_values=sv[:r + 5].tolist()))
     rm = assemble_reduced(model, V, points, point_w, static)
-    extra = sample_actuation(spec, n_predictors, fraction, seed + 1) if n_predictors else np.zeros((0, spec.n))
-    return with_predictors(rm, spec, params, np.concatenate([samples, extra]), progress)
+    return with_predictors(rm, spec, params, np.concatenate([samples, predictor_samples(spec, n_predictors, fraction,
+                                                                                      seed + 1)]), progress)
+
+
+def predictor_samples(spec: est.InverseSpec, n: int, fraction: float = 1.0, seed: int = 1) -> np.ndarray:
+    """(n + 1, n_act) actuation values for the batched estimator's predictors: zero load, and
+    n/4 each uniform in the box scaled by 1/8, 1/4, 1/2 and 1 of `fraction` -- denser near
+    zero load, where most of a recording's frames are: a frame whose nearest snapshot holds a
+    much larger load needs damped Gauss-Newton steps (measured on the strip: 4 iterations a
+    frame instead of 10-20)."""
+    parts = [sample_actuation(spec, n // 4 + (i < n % 4), f * fraction, seed + i)
+             for i, f in enumerate((0.125, 0.25, 0.5, 1.0))]
+    return np.concatenate([np.zeros((1, spec.n))] + parts)
 
 
 def with_predictors(rm: ReducedModel, spec: est.InverseSpec, params: Params, samples: np.ndarray,

@@ -120,3 +120,77 @@ def test_batch_gradients_agree_with_the_full_model(finger_case):
     # within the reduced model's own error (its force is within 1-2 % of the full model's)
     assert np.allclose(np.asarray(gb[0]), np.asarray(gf[0]), rtol=3e-2)
     assert float(jnp.linalg.norm(gb[1] - gf[1])) < 3e-2 * float(jnp.linalg.norm(gf[1]))
+
+
+@pytest.fixture(scope="module")
+def strip_case():
+    """The default (graded) strip pushed by two pads the estimator does not have (at 50 and
+    100 mm), through a loading cycle in the working range, as experiments.bench_estimate."""
+    g = dv.StripGeometry()
+    extra = tuple(fj.Pad(f"t{x}mm", (x * 1e-3, g.width / 2, 0.0), (0.0, 0.0, -1.0), g.pad_radius) for x in (50, 100))
+    strip = fj.build_model(dv.strip_mesh(), "neo_hookean", pads=dv.strip_pads(g) + extra)
+    p = fj.make_params(strip, **dv.STRIP_MATERIAL)
+    spec = dv.strip_spec(strip, p, qp="jax")
+    rm = rd.build_reduced(strip, spec, p, **dv.reduced_training("strip", spec), progress=False)
+    s = np.linspace(0, 2 * np.pi, 32)
+    f = 0.5 * dv.strip_nominal_force() * np.stack([np.sin(s), -0.6 * np.sin(2 * s + 0.5)], 1)
+    i = [strip.static.pad_names.index(n) for n in ("t50mm", "t100mm")]
+    U = [fj.solve_full(strip, p._replace(forces=p.forces.at[jnp.asarray(i)].set(jnp.asarray(fk))))[1] for fk in f]
+    targets = np.array([np.asarray(inv.readout(strip, spec, u)) for u in U])
+    markers = np.array([np.asarray(fj.effector_positions(strip, u, "markers")) for u in U])
+    return strip, p, spec, rm, targets, markers
+
+
+def test_batch_converges_on_every_strip_frame(strip_case):
+    """The slender strip: a frame whose nearest snapshot holds a much larger load must still
+    converge (damped steps), and its markers are the reduced model's, near the truth."""
+    strip, p, spec, rm, targets, markers = strip_case
+    length = float(np.ptp(np.asarray(strip.nodes)[:, 0]))
+    out = bt.estimate_batch(rm, spec, p, targets)
+    assert np.all(np.asarray(out.status) == inv.CONVERGED), np.asarray(out.status)
+    assert float(np.abs(np.asarray(out.markers) - markers).max()) < 1e-3 * length
+    # predictors only far out (16, uniform in the whole training box): every first step overshoots
+    far = rd.with_predictors(rm, spec, p, rd.sample_actuation(spec, 16, dv.reduced_training("strip", spec)["fraction"]))
+    out_far = bt.estimate_batch(far, spec, p, targets)
+    assert np.all(np.asarray(out_far.status) == inv.CONVERGED), np.asarray(out_far.status)
+    assert float(np.abs(np.asarray(out_far.markers - out.markers)).max()) < 1e-6 * length
+
+
+_SHARDED = """
+import pickle, sys
+import jax
+jax.config.update("jax_enable_x64", True)
+import jax.numpy as jnp, numpy as np
+from fem_jax import batch as bt
+rm, spec, p, T = pickle.load(open(sys.argv[1], "rb"))
+assert len(jax.devices()) == 2, jax.devices()
+out = bt.estimate_batch(rm, spec, p, T)
+g = jax.grad(lambda E, t: jnp.nansum(bt.differentiable_estimate_batch(rm, spec, p._replace(E=E), t, jnp.zeros((len(t), 0)))[1]),
+             argnums=(0, 1))(p.E, jnp.asarray(T))
+np.savez(sys.argv[2], lam=out.lam, markers=out.markers, status=out.status, gE=g[0], gT=g[1])
+"""
+
+
+def test_batch_sharded_over_two_devices_gives_the_same_results(strip_case, tmp_path):
+    """XLA_FLAGS=--xla_force_host_platform_device_count=2: the frames are split over two CPU
+    devices (jax.shard_map), an odd count so one device's share is padded."""
+    import os
+    import pickle
+    import subprocess
+    import sys
+    _, p, spec, rm, targets, _ = strip_case
+    T = targets[:7]
+    with open(tmp_path / "case.pkl", "wb") as fh:
+        pickle.dump((rm, spec, p, T), fh)
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu")
+    subprocess.run([sys.executable, "-c", _SHARDED, str(tmp_path / "case.pkl"), str(tmp_path / "out.npz")],
+                   check=True, env=env, timeout=600)
+    two = np.load(tmp_path / "out.npz")
+    one = bt.estimate_batch(rm, spec, p, T)
+    g = jax.grad(lambda E, t: jnp.nansum(bt.differentiable_estimate_batch(rm, spec, p._replace(E=E), t,
+                                                                          jnp.zeros((len(t), 0)))[1]),
+                 argnums=(0, 1))(p.E, jnp.asarray(T))
+    assert np.array_equal(two["status"], np.asarray(one.status))
+    assert np.allclose(two["lam"], np.asarray(one.lam), rtol=1e-12, atol=1e-15)
+    assert np.allclose(two["markers"], np.asarray(one.markers), rtol=1e-12, atol=1e-15)
+    assert np.allclose(two["gE"], float(g[0]), rtol=1e-10) and np.allclose(two["gT"], np.asarray(g[1]), rtol=1e-10, atol=1e-12)
