@@ -149,3 +149,93 @@ def chain_frame(est: Estimator, mp: ModelParams, target, pressure, pad_x, previo
     lam, U, res = inv.differentiable_estimate(model, est.spec, params, target, kv, previous=previous)
     force = lam[1] if est.rig == "finger" else jnp.asarray(0.0)
     return force, effector_positions(model, U, "markers")[:, (0, 2)], res
+
+
+# ---------------------------------------------------------------- the reduced chain
+
+REDUCED_SAMPLES_PER_POINT = 12  # finger: full-order training solves per contact point
+REDUCED_PREDICTORS = 128        # batched estimator's predictors per inverse problem
+
+
+@dataclass(frozen=True, eq=False)
+class ReducedChain:
+    """The estimator's reduced models for the batched chain (`fem_jax.batch`): one basis for
+    the rig's whole load space (the finger: the pressure and all four contact points), and per
+    inverse problem its spec and the ReducedModel holding that problem's predictors --
+    problems[pad_x or None] = (ReducedModel, InverseSpec)."""
+
+    problems: dict
+    train_s: float
+
+
+def reduced_chain(est: Estimator, mp: ModelParams, progress: bool = False) -> ReducedChain:
+    """Train the rig's reduced chain at the material mp (it serves other E and scale too: the
+    body's energy is linear in E, the scale multiplies stiffness and pressure, and the batched
+    estimator moves its predictors with them; the constraint layer's penalty is the inexact
+    term). The strip: devices.reduced_training's box. The finger: REDUCED_SAMPLES_PER_POINT
+    full-order solves at each contact point (pressure and that pad's force uniform in their
+    ranges), so that one basis spans the four points' shapes."""
+    import time
+    from fem_jax import reduced as rd
+
+    t = time.perf_counter()
+    params = canonical_params(fem_params(est, mp))
+    if est.rig == "strip":
+        spec = replace(est.spec, qp="jax")
+        rm = rd.build_reduced(est.model, spec, params, **dv.reduced_training("strip", spec),
+                              n_predictors=REDUCED_PREDICTORS, progress=progress)
+        return ReducedChain({None: (rm, spec)}, time.perf_counter() - t)
+    names = [n for n in est.model.static.pad_names]
+    box = dv.finger_spec(est.model, params, pad=names[0])
+    spec_all = inv.make_spec(est.model, params, ("pressure",) + tuple(names), (True,) + (False,) * len(names),
+                             (0.0,) * (1 + len(names)), (box.upper[0],) + (box.upper[1],) * len(names),
+                             box.effector, box.readout, noise=box.noise, eps=box.eps, qp="jax")
+    rng = np.random.default_rng(0)
+    n = REDUCED_SAMPLES_PER_POINT
+    samples = np.zeros((n * len(names), spec_all.n))
+    for k in range(len(names)):
+        samples[k * n:(k + 1) * n, 0] = box.upper[0] * rng.random(n)
+        samples[k * n:(k + 1) * n, 1 + k] = box.upper[1] * rng.random(n)
+    base = rd.build_reduced(est.model, spec_all, params, samples=samples, ecsw_tol=1e-4, n_predictors=0,
+                            progress=progress)
+    problems = {}
+    for name, x in zip(names, est.pad_x):
+        spec = dv.finger_spec(est.model, params, pad=name, qp="jax")
+        problems[x] = (rd.with_predictors(base, spec, params, rd.predictor_samples(spec, REDUCED_PREDICTORS),
+                                          progress), spec)
+    return ReducedChain(problems, time.perf_counter() - t)
+
+
+def estimate_frames_reduced(est: Estimator, red: ReducedChain, mp: ModelParams, targets, pressure, pad_x):
+    """`estimate_frames` on the reduced chain, batched (every frame independent): force (n,) [N]
+    (strip: NaN), markers (n, n_markers, 2) [m], status (n,) -- frames grouped by contact point."""
+    from fem_jax import batch as bt
+
+    params = canonical_params(fem_params(est, mp))
+    targets = np.asarray(targets, float)
+    n = len(targets)
+    force, status = np.full(n, np.nan), np.zeros(n, int)
+    markers = np.zeros((n, est.model.effectors["markers"][0].shape[0], 2))
+    if est.rig == "strip":
+        groups = {None: np.arange(n)}
+    else:
+        pressure = measured_pressure(est, pressure)
+        pad_x = np.asarray(pad_x, float)
+        groups = {}
+        for x in red.problems:
+            groups[x] = np.flatnonzero(np.abs(pad_x - x) <= 1e-4)
+        missing = np.setdiff1d(np.arange(n), np.concatenate(list(groups.values())))
+        if len(missing):
+            raise ValueError(f"finger: no reduced problem for the contact point of {len(missing)} frame(s), first "
+                             f"frame {missing[0]} at x = {1e3 * pad_x[missing[0]]:.1f} mm")
+    for x, idx in groups.items():
+        if not len(idx):
+            continue
+        rm, spec = red.problems[x]
+        known = None if est.rig == "strip" else np.asarray(pressure)[idx, None]
+        res = bt.estimate_batch(rm, spec, params, targets[idx], known)
+        status[idx] = np.asarray(res.status)
+        markers[idx] = np.asarray(res.markers)[:, :, (0, 2)]
+        if est.rig == "finger":
+            force[idx] = np.asarray(res.lam[:, 1])
+    return force, markers, status

@@ -1,6 +1,6 @@
 """Staged vs joint identification on the bundled default recordings, scored on the held-out tests.
 
-    python -m experiments.joint_identification [--data datasets] [--out results] [--stride 3]
+    python -m experiments.joint_identification [--data datasets] [--out results] [--stride 8] [--seed 0]
 
 Fits (calibration/identify.py; they never read truth files): per rig the staged baseline
 (regressor on nominal shape vectors; finger E from the pressure sweeps; scale on the validation
@@ -42,7 +42,7 @@ def score(rig, est, mp, reg, data, stride, with_camera):
     F, contact = f.force[idx], f.force[idx] > idf.CONTACT_N
     F_hat, markers, status = ch.estimate_frames(est, mp, targets, f.pressure[idx], pad_x, progress=True)
     marker_pct, force_pct = idf.frame_errors(rig, markers, f.markers[idx], F_hat, F, status)
-    out = {"frames": int(len(idx)), "converged": int(np.sum(status == Status.CONVERGED)),
+    out = {"frames": int(len(idx)), "converged": int(np.sum(status == Status.CONVERGED)), "status": status.tolist(),
            "position_err_pct": marker_pct.mean(axis=0).tolist(), "t": f.t[idx].tolist(),
            "markers_est": markers.tolist()}
     if rig == "finger":
@@ -55,6 +55,40 @@ def score(rig, est, mp, reg, data, stride, with_camera):
             out["force_err_camera_pct"] = float(force_cam_pct[contact].mean())
             out["converged_camera"] = int(np.sum(st == Status.CONVERGED))
             out["force_camera"] = F_cam.tolist()
+    return out
+
+
+def score_reduced(rig, est, red, mp, reg, data, full):
+    """The reduced chain (batched, `chain.estimate_frames_reduced`) on *every* test frame, and
+    its distance to the full chain's estimates on the frames `full` (a `score` result) scored:
+    the two must agree within the reduced model's own error."""
+    from calibration import chain as ch
+    from calibration import identify as idf
+    from fem_jax.inverse import Status
+
+    f = data.frames["test"]
+    idx = data.valid["test"]
+    targets = idf.regressor_targets(reg, data, "test")
+    pad_x = np.array(f.pads)[f.pad[idx]] if f.pads else np.zeros(len(idx))
+    F, contact = f.force[idx], f.force[idx] > idf.CONTACT_N
+    t = time.perf_counter()
+    F_hat, markers, status = ch.estimate_frames_reduced(est, red, mp, targets, f.pressure[idx], pad_x)
+    wall = time.perf_counter() - t
+    marker_pct, force_pct = idf.frame_errors(rig, markers, f.markers[idx], F_hat, F, status)
+    ok = status == Status.CONVERGED
+    out = {"frames": int(len(idx)), "converged": int(ok.sum()), "wall_s": round(wall, 2),
+           "position_err_pct": marker_pct.mean(axis=0).tolist()}
+    # against the full chain on the frames it scored (both converged)
+    common = np.searchsorted(idx, np.searchsorted(f.t, full["t"]))
+    both = ok[common] & (np.asarray(full["status"]) == Status.CONVERGED)
+    length = float(np.ptp(np.asarray(est.model.nodes)[:, 0]))
+    d = np.linalg.norm(markers[common][both] - np.asarray(full["markers_est"])[both], axis=-1)
+    out["vs_full_frames"] = int(both.sum())
+    out["vs_full_markers_max_pct_of_length"] = float(100 * d.max() / length) if d.size else None
+    if rig == "finger":
+        out["force_err_sensor_pct"] = float(force_pct[contact].mean())
+        df = np.abs(F_hat[common][both] - np.asarray(full["force_sensor"])[both])
+        out["vs_full_force_max_pct_of_5N"] = float(100 * df.max() / idf.FORCE_RANGE) if df.size else None
     return out
 
 
@@ -72,7 +106,7 @@ JOINT_OPTIONS = {"strip": dict(steps=10, n_select=24, fit_model=False),
                  "finger": dict(steps=10, n_chain=16, n_select=16, lr_model=0.02)}
 
 
-def run_rig(rig, data_dir, out_dir, stride, steps, key):
+def run_rig(rig, data_dir, out_dir, stride, steps, key, reduced=True):
     from calibration import chain as ch
     from calibration import identify as idf
     from fem_jax import devices as dv
@@ -97,11 +131,17 @@ def run_rig(rig, data_dir, out_dir, stride, steps, key):
         mp = ch.model_params(dv.STRIP_MATERIAL["E"], 1.0)  # not identified (E x scale invariance)
     staged = {"E": float(np.exp(mp.log_E)), "scale": float(np.exp(mp.log_scale)),
               "score": score(rig, est, mp, reg, data, stride, with_camera=True)}
+    red = ch.reduced_chain(est, mp, progress=True) if reduced else None
+    if red:
+        staged["score_reduced"] = score_reduced(rig, est, red, mp, reg, data, staged["score"])
+        res["reduced_train_s"] = red.train_s
     theta, hist = idf.joint_fit({"model": mp, "regressor": reg}, est, data, opts, key,
                                 checkpoint=checkpoint_path(out_dir, rig))
     mpj = theta["model"]
     joint = {"E": float(np.exp(mpj.log_E)), "scale": float(np.exp(mpj.log_scale)), "history": hist,
              "score": score(rig, est, mpj, theta["regressor"], data, stride, with_camera=True)}
+    if red:
+        joint["score_reduced"] = score_reduced(rig, est, red, mpj, theta["regressor"], data, joint["score"])
     e_none = None
     if rig == "finger":
         e_none = idf.fit_E_sweeps(est, idf.prepare(data_dir / "finger_none"), dv.FINGER_MATERIAL["E"])["E"]
@@ -155,6 +195,8 @@ def main(argv=None):
     ap.add_argument("--out", type=Path, default=Path("results"))
     ap.add_argument("--stride", type=int, default=8, help="score every n-th test frame (30 Hz / 8 = 3.75 Hz)")
     ap.add_argument("--steps", type=int, default=None, help="joint optimisation steps per rig (default: JOINT_OPTIONS)")
+    ap.add_argument("--no-reduced", action="store_true", help="skip the reduced chain's scoring of every test frame")
+    ap.add_argument("--seed", type=int, default=0, help="PRNG seed of the regressors' training and the joint minibatches")
     args = ap.parse_args(argv)
     jax.config.update("jax_enable_x64", True)
     from calibration import identify as idf
@@ -162,13 +204,13 @@ def main(argv=None):
 
     t0 = time.time()
     args.out.mkdir(parents=True, exist_ok=True)
-    key = jax.random.PRNGKey(0)
+    key = jax.random.PRNGKey(args.seed)
     for rig in ("strip", "finger"):  # a corrupt checkpoint fails now, not after the staged fits
         if checkpoint_path(args.out, rig).exists():
             idf.read_checkpoint(checkpoint_path(args.out, rig))
     rig_results, e_none = {}, None
     for rig in ("strip", "finger"):
-        res, staged, joint, e = run_rig(rig, args.data, args.out, args.stride, args.steps, key)
+        res, staged, joint, e = run_rig(rig, args.data, args.out, args.stride, args.steps, key, not args.no_reduced)
         rig_results[rig] = {"fit": res, "staged": staged, "joint": joint}
         e_none = e if e is not None else e_none
     # ---- scoring step: the only place that opens a truth file
@@ -192,6 +234,17 @@ def main(argv=None):
             "finger_E_identified_pa": rig_results["finger"][label]["E"],
             "scale_factor": rig_results["finger"][label]["scale"],
         }
+        if "score_reduced" in rig_results["strip"][label]:
+            sr, fr = rig_results["strip"][label]["score_reduced"], rig_results["finger"][label]["score_reduced"]
+            summary[label]["reduced_chain_every_test_frame"] = {
+                "strip_frames": sr["frames"], "strip_converged": sr["converged"],
+                "strip_last_covered_pct": sr["position_err_pct"][7], "strip_tip_pct": sr["position_err_pct"][-1],
+                "finger_frames": fr["frames"], "finger_converged": fr["converged"],
+                "finger_tip_pct": fr["position_err_pct"][-1], "force_err_sensor_pct": fr["force_err_sensor_pct"],
+                "vs_full_markers_max_pct_of_length": {"strip": sr["vs_full_markers_max_pct_of_length"],
+                                                      "finger": fr["vs_full_markers_max_pct_of_length"]},
+                "vs_full_force_max_pct_of_5N": fr["vs_full_force_max_pct_of_5N"],
+                "wall_s": {"strip": sr["wall_s"], "finger": fr["wall_s"]}}
     summary.update({
         "finger_E_truth_pa": truth["small_strain_modulus_pa"],
         "finger_E_no_effect_recording_pa": e_none, "finger_E_truth_no_effect_pa": truth_none["small_strain_modulus_pa"],
@@ -203,6 +256,7 @@ def main(argv=None):
         # chain frames left out of the joint loss (estimate not CONVERGED), summed over steps
         "joint_chain_frames_failed": {r: sum(s["chain_failed"] for s in rig_results[r]["joint"]["history"]["steps"])
                                       for r in ("strip", "finger")},
+        "seed": args.seed,
         "wall_s": time.time() - t0,
     })
     write_json(args.out / "identification.json", summary)

@@ -1,0 +1,45 @@
+"""The reduced chain of calibration (`chain.reduced_chain`, `estimate_frames_reduced`): the same
+estimates as the full chain within the reduced model's error, per frame, at another material
+than it was trained at; frames at a contact point it has no problem for are refused; and the
+seed-spread statistics of experiments.seed_spread."""
+import numpy as np
+import pytest
+
+from calibration import chain as ch
+from experiments import seed_spread as ss
+from fem_jax import devices as dv
+from fem_jax.inverse import Status, readout
+from fem_jax.model import full_displacement, make_params
+from fem_jax.solver import equilibrium
+
+
+def test_reduced_chain_matches_the_full_chain(small_finger):
+    model = small_finger
+    spec = dv.finger_spec(model, make_params(model, **dv.FINGER_MATERIAL), pad=model.static.pad_names[0])
+    est = ch.Estimator("finger", model, spec, (0.02,))
+    red = ch.reduced_chain(est, ch.model_params(dv.FINGER_MATERIAL["E"]))
+    mp = ch.model_params(1.2 * dv.FINGER_MATERIAL["E"], 0.9)  # not the training material
+    pressures, forces = np.array([0.0, 8e3, 15e3, 20e3]), np.array([1.0, 0.0, 2.0, 3.5])
+    targets = []
+    for p, F in zip(pressures, forces):
+        par = make_params(model, E=1.2 * dv.FINGER_MATERIAL["E"], nu=dv.FINGER_MATERIAL["nu"], scale=0.9, pressure=p,
+                          forces=np.array([F]))
+        targets.append(np.asarray(readout(model, spec, full_displacement(model, equilibrium(model, par).u))))
+    pad_x = np.full(4, 0.02)
+    F_red, m_red, st_red = ch.estimate_frames_reduced(est, red, mp, np.array(targets), pressures, pad_x)
+    F_full, m_full, st_full = ch.estimate_frames(est, mp, np.array(targets), pressures, pad_x)
+    assert np.all(st_red == Status.CONVERGED) and np.all(st_full == Status.CONVERGED)
+    assert np.all(np.abs(F_red - F_full) < 0.02 * 5.0)  # within 2 % of the 5 N range
+    assert np.abs(m_red - m_full).max() < 1e-3 * 0.04  # 0.1 % of the length
+    assert np.abs(F_full - forces).max() < 1e-3  # and the full chain recovers the truth
+    with pytest.raises(ValueError, match="no reduced problem for the contact point of 1 frame"):
+        ch.estimate_frames_reduced(est, red, mp, np.array(targets[:1]), pressures[:1], np.array([0.03]))
+
+
+def test_seed_spread_statistics():
+    runs = [{"staged": {k: 1.0 + i for k in ss.FIGURES}, "joint": {k: 0.5 + 2 * i for k in ss.FIGURES}} for i in range(3)]
+    out = ss.spread(runs)["finger_tip_pct"]
+    assert out["staged"]["mean"] == pytest.approx(2.0) and out["staged"]["sd"] == pytest.approx(1.0)
+    assert out["joint"]["mean"] == pytest.approx(2.5) and out["joint"]["sd"] == pytest.approx(2.0)
+    # paired: joint - staged = -0.5, 0.5, 1.5
+    assert out["joint_minus_staged"]["mean"] == pytest.approx(0.5) and out["joint_minus_staged"]["sd"] == pytest.approx(1.0)
