@@ -161,8 +161,8 @@ REDUCED_PREDICTORS = 128        # batched estimator's predictors per inverse pro
 class ReducedChain:
     """The estimator's reduced models for the batched chain (`fem_jax.batch`): one basis for
     the rig's whole load space (the finger: the pressure and all four contact points), and per
-    inverse problem its spec and the ReducedModel holding that problem's predictors --
-    problems[pad_x or None] = (ReducedModel, InverseSpec)."""
+    contact point the ReducedModel re-pointed there, holding its predictors, with the one
+    InverseSpec they share -- problems[pad_x or None] = (ReducedModel, InverseSpec)."""
 
     problems: dict
     train_s: float
@@ -185,7 +185,7 @@ def reduced_chain(est: Estimator, mp: ModelParams, progress: bool = False) -> Re
         rm = rd.build_reduced(est.model, spec, params, **dv.reduced_training("strip", spec),
                               n_predictors=REDUCED_PREDICTORS, progress=progress)
         return ReducedChain({None: (rm, spec)}, time.perf_counter() - t)
-    names = [n for n in est.model.static.pad_names]
+    names = list(est.model.static.pad_names)
     box = dv.finger_spec(est.model, params, pad=names[0])
     spec_all = inv.make_spec(est.model, params, ("pressure",) + tuple(names), (True,) + (False,) * len(names),
                              (0.0,) * (1 + len(names)), (box.upper[0],) + (box.upper[1],) * len(names),
@@ -198,12 +198,16 @@ def reduced_chain(est: Estimator, mp: ModelParams, progress: bool = False) -> Re
         samples[k * n:(k + 1) * n, 1 + k] = box.upper[1] * rng.random(n)
     base = rd.build_reduced(est.model, spec_all, params, samples=samples, ecsw_tol=1e-4, n_predictors=0,
                             progress=progress)
-    problems = {}
-    for name, x in zip(names, est.pad_x):
-        spec = dv.finger_spec(est.model, params, pad=name, qp="jax")
-        problems[x] = (rd.with_predictors(base, spec, params, rd.predictor_samples(spec, REDUCED_PREDICTORS),
-                                          progress), spec)
-    return ReducedChain(problems, time.perf_counter() - t)
+    # one inverse problem (the spec's pad is the model's first) re-pointed per contact point by
+    # swapping that pad's projected load into the first row, as `Estimator.model_for` does on
+    # the full model: one compilation serves every point
+    spec = dv.finger_spec(est.model, params, pad=names[0], qp="jax")
+    samples = rd.predictor_samples(spec, REDUCED_PREDICTORS)
+    rms = [rd.with_predictors(replace(base, pad_r=base.pad_r.at[0].set(base.pad_r[k])), spec, params, samples, progress)
+           for k in range(len(names))]
+    n = min(rm.snap_q.shape[0] for rm in rms)  # equal table sizes (a sample may not converge): one compilation
+    trim = lambda rm: replace(rm, snap_q=rm.snap_q[:n], snap_lam=rm.snap_lam[:n], snap_dq=rm.snap_dq[:n])
+    return ReducedChain({x: (trim(rm), spec) for x, rm in zip(est.pad_x, rms)}, time.perf_counter() - t)
 
 
 def estimate_frames_reduced(est: Estimator, red: ReducedChain, mp: ModelParams, targets, pressure, pad_x):

@@ -32,6 +32,7 @@ joint loss (counted) and count as failed in every score (`frame_errors`).
 from __future__ import annotations
 
 import dataclasses
+from functools import partial
 import hashlib
 import io
 import json
@@ -227,6 +228,7 @@ class JointOptions:
     checkpoint_every: int = 5   # also the interval of the selection score
     n_select: int = 12          # selection-block frames scored at step 0 and every checkpoint
     fit_model: bool = True      # False for the strip (E and scale not identified)
+    chain: str = "full"         # "reduced": every fit-block known-load frame on the batched reduced chain
 
 
 def _optimizer(opts: JointOptions):
@@ -234,13 +236,15 @@ def _optimizer(opts: JointOptions):
                                  {"model": "model", "regressor": "regressor"})
 
 
-def joint_loss_terms(theta, est: ch.Estimator, data: RigData, batch: dict, key, warm: dict):
+def joint_loss_terms(theta, est: ch.Estimator, data: RigData, batch: dict, key, warm: dict,
+                     red: ch.ReducedChain | None = None):
     """Loss terms of one minibatch and the chain frames left out of them.
 
     batch: {"regressor": (x, y) training samples, "sweep": sweep frame indices or None,
-    "chain": validation frame indices through the full chain}; key: dropout key (None: the
-    deterministic evaluation loss); warm: per-frame previous EstimateResults (warm starts,
-    updated in place).
+    "chain": validation frame indices through the chain}; key: dropout key (None: the
+    deterministic evaluation loss); warm: per-frame previous EstimateResults (warm starts of
+    the full chain, updated in place); red: run the chain frames on this batched reduced chain
+    (`reduced_chain_terms`) instead of the full one, frame by frame.
     Returns (terms, failed): terms a dict of dimensionless scalars (the loss is their sum);
     failed {frame: status} of the chain frames whose estimate is not Status.CONVERGED
     (POOR_FIT included). Those are left out of the chain terms -- the mean is over the others,
@@ -261,6 +265,11 @@ def joint_loss_terms(theta, est: ch.Estimator, data: RigData, batch: dict, key, 
         terms["sweep_markers"] = jnp.mean(jnp.stack(errs))
     session = "val"
     f = data.frames[session]
+    if red is not None:
+        rows = np.searchsorted(data.valid[session], batch["chain"])
+        targets = rg.apply(reg, jnp.asarray(data.X[session][rows]))
+        chain_terms, failed = reduced_chain_terms(est, red, mp, targets, np.asarray(batch["chain"]), data)
+        return terms | chain_terms, failed
     m_err, f_err, failed = [], [], {}
     for k in batch["chain"]:
         row = int(np.searchsorted(data.valid[session], k))
@@ -285,6 +294,94 @@ def joint_loss_terms(theta, est: ch.Estimator, data: RigData, batch: dict, key, 
         terms["chain_markers"] = jnp.mean(jnp.stack(m_err))
     if f_err:
         terms["chain_force"] = jnp.mean(jnp.stack(f_err))
+    return terms, failed
+
+
+@partial(jax.jit, static_argnames=("spec",))
+def _reduced_chain_vjp(rm, spec, params, targets, known, cam, dist, F, weight, cotangent):
+    """One contact point's frames through the batched reduced chain: (marker sum, force sum,
+    status (n,), d(cotangent . sums)/d params, .../d targets) -- sums over the frames with
+    weight 1 whose estimate converged of each frame's mean squared marker error relative to
+    1 % of its distance to the base, and of ((F_hat - F) / FORCE_SCALE)^2."""
+    from fem_jax import batch as bt
+
+    def sums(p, t):
+        lam, markers, res = bt.differentiable_estimate_batch(rm, spec, p, t, known)
+        ok = (res.status == inv.Status.CONVERGED) & (weight > 0)
+        m = jnp.mean(jnp.sum((markers[:, :, (0, 2)] - cam) ** 2, -1) / (0.01 * dist) ** 2, axis=1)
+        f = ((lam[:, -1] - F) / FORCE_SCALE) ** 2
+        return jnp.stack([jnp.sum(jnp.where(ok, m, 0.0)), jnp.sum(jnp.where(ok, f, 0.0))]), res.status
+
+    out, vjp, status = jax.vjp(sums, params, targets, has_aux=True)
+    g_params, g_targets = vjp(cotangent)
+    return out[0], out[1], status, g_params, g_targets
+
+
+def _linear_surrogate(value, grads, primals):
+    """A scalar equal to value whose gradient with respect to primals is grads (a pytree like
+    primals): value + grads . (primals - stop_gradient(primals)). It splices a gradient computed
+    in a jitted call into the eager loss that the optimizer differentiates."""
+    sg = jax.lax.stop_gradient
+    dots = jax.tree_util.tree_map(lambda g, x: jnp.sum(sg(g) * (x - sg(x))), grads, primals)
+    return sg(value) + sum(jax.tree_util.tree_leaves(dots))
+
+
+def reduced_chain_terms(est: ch.Estimator, red: ch.ReducedChain, mp: ch.ModelParams, targets, frames, data: RigData):
+    """The joint loss's chain terms over validation frames `frames` (n,) on the batched reduced
+    chain: (terms {"chain_markers", "chain_force" (finger)}, failed {frame: status}) as
+    `joint_loss_terms` defines them (means over the converged frames), differentiable in mp and
+    targets (n, m) (the regressor's outputs). Each contact point's frames are padded to the
+    largest group's count, so the jitted chain compiles once per rig."""
+    if not len(frames):
+        return {}, {}
+    f = data.frames["val"]
+    params = ch.fem_params(est, mp)
+    pad_x = np.array(f.pads)[f.pad[frames]] if f.pads else None
+    groups = [(None, np.arange(len(frames)))] if pad_x is None else \
+        [(x, np.flatnonzero(np.abs(pad_x - x) <= 1e-4)) for x in red.problems]
+    groups = [(x, g) for x, g in groups if len(g)]
+    if pad_x is not None and sum(len(g) for _, g in groups) != len(frames):
+        raise FitError("joint loss: validation frames at a contact point the reduced chain has no problem for")
+    size = max(len(g) for _, g in groups)
+    n_ok = 0
+    parts, failed = [], {}
+    for x, g in groups:
+        rm, spec = red.problems[x]
+        rows = np.concatenate([g, np.repeat(g[:1], size - len(g))])  # padding: weight 0
+        weight = jnp.asarray(np.arange(size) < len(g), float)
+        k = frames[rows]
+        known = (np.zeros((size, 0)) if pad_x is None else ch.measured_pressure(est, f.pressure[k])[:, None])
+        dist = np.linalg.norm(f.markers[k] - base_point(data.rig), axis=-1)
+        parts.append((rows, k, weight, known, dist, rm, spec))
+    # the mean over converged frames needs their count first: statuses come from a forward pass
+    # inside the same jitted call, so the count is applied as the cotangent's scale after it
+    outs = []
+    for rows, k, weight, known, dist, rm, spec in parts:
+        t = targets[rows]
+        out = _reduced_chain_vjp(rm, spec, jax.lax.stop_gradient(params), jax.lax.stop_gradient(t), jnp.asarray(known),
+                                 jnp.asarray(f.markers[k]), jnp.asarray(dist), jnp.asarray(np.nan_to_num(f.force[k])),
+                                 weight, jnp.asarray([1.0, 1.0 if data.rig == "finger" else 0.0]))
+        status = np.asarray(out[2])
+        ok = (status == inv.Status.CONVERGED) & (np.asarray(weight) > 0)
+        n_ok += int(ok.sum())
+        for j in np.flatnonzero(~ok & (np.asarray(weight) > 0)):
+            failed[int(k[j])] = int(status[j])
+        outs.append((out, t))
+    if not n_ok:
+        raise FitError(f"joint loss: no chain frame estimated on the reduced chain: session 'val', frames "
+                       f"{rg.listed(np.asarray(list(failed)))} (status {_status_names(failed.values())})")
+    is_finger = data.rig == "finger"
+    m_terms, f_terms = [], []
+    for (m_sum, f_sum, _, g_p, g_t), t in outs:
+        # the marker and force sums share the cotangent (1, 1): the surrogate carries their
+        # summed gradient on the marker term, the force term carries only its value
+        g_p = jax.tree_util.tree_map(lambda a: a / n_ok, g_p)
+        g_t = g_t / n_ok
+        m_terms.append(_linear_surrogate(m_sum / n_ok, (g_p, g_t), (params, t)))
+        f_terms.append(f_sum / n_ok)
+    terms = {"chain_markers": sum(m_terms)}
+    if is_finger:
+        terms["chain_force"] = jax.lax.stop_gradient(sum(f_terms))
     return terms, failed
 
 
@@ -352,13 +449,14 @@ def selection_score(theta, est: ch.Estimator, data: RigData, idx) -> float:
     return float(per_frame.mean())
 
 
-def chain_frames(data: RigData, n: int) -> np.ndarray:
-    """The joint loss's full-chain frames: n frames spread evenly over the validation fit
+def chain_frames(data: RigData, n: int | None) -> np.ndarray:
+    """The joint loss's full-chain frames (n None: all of them, for the reduced chain): n frames spread evenly over the validation fit
     blocks' frames with a known load point -- the same every step, because a frame
     warm-started from its own last estimate costs ~0.6 s with its gradient and a cold one
     3-5 s (finger), and because a fixed set gives a deterministic chain term (3 random frames a
     step made the step losses vary 5x and adam random-walk E and s)."""
-    return _evenly(np.intersect1d(validation_split(data)[0], known_load_frames(data.frames["val"])), n)
+    frames = np.intersect1d(validation_split(data)[0], known_load_frames(data.frames["val"]))
+    return frames if n is None else _evenly(frames, n)
 
 
 def _batch(data: RigData, opts: JointOptions, key, step: int, train_xy, chain) -> dict:
@@ -535,7 +633,8 @@ def _save(path: Path, identity: dict, theta0, step: int, theta, state, history: 
 
 
 def joint_fit(theta0: dict, est: ch.Estimator, data: RigData, opts: JointOptions, key,
-              checkpoint: Path | None = None, progress: bool = True, stop_after: int | None = None):
+              checkpoint: Path | None = None, progress: bool = True, stop_after: int | None = None,
+              red: ch.ReducedChain | None = None):
     """The joint loop (see module docstring); returns (theta, history): history["steps"] the
     loss terms of every step (and "chain_failed": how many of its chain frames were left out,
     status not CONVERGED), history["selection"] the selection scores [%] by step and
@@ -565,7 +664,11 @@ def joint_fit(theta0: dict, est: ch.Estimator, data: RigData, opts: JointOptions
         start, theta, state, history, best = _resume(Path(checkpoint), data, opts, key, theta0, state)
     select_idx = selection_frames(data, opts.n_select)
     warm: dict = {}
-    chain = chain_frames(data, opts.n_chain)
+    if (opts.chain == "reduced") != (red is not None):
+        raise ValueError(f"joint fit: options ask for the {opts.chain!r} chain, "
+                         f"{'no' if red is None else 'a'} reduced chain given")
+    # the reduced chain takes every fit-block known-load frame, the full one n_chain of them
+    chain = chain_frames(data, None if red is not None else opts.n_chain)
     train_xy = training_set(data)  # FitError on non-finite training frames
     val = data.frames["val"]
     _require_finite("joint fit (chain frames)", "val", chain, val.markers[chain], val.force[chain])
@@ -578,7 +681,7 @@ def joint_fit(theta0: dict, est: ch.Estimator, data: RigData, opts: JointOptions
     def total(th, batch, k):
         if not opts.fit_model:
             th = {**th, "model": jax.lax.stop_gradient(th["model"])}
-        terms, failed = joint_loss_terms(th, est, data, batch, k, warm)
+        terms, failed = joint_loss_terms(th, est, data, batch, k, warm, red)
         return sum(terms.values()), (terms, failed)
 
     def consider(step, th):

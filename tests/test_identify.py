@@ -179,3 +179,38 @@ def test_only_frames_with_a_known_load_point_enter_the_chain():
     assert len(k) > 0 and np.all(val.pad[k] >= 0) and np.all(val.force[k] > idf.CONTACT_N)
     assert len(idf.known_load_frames(finger.frames["train"])) == 0  # hand pushes, no force-torque sensor
     assert len(k) < len(val.t)  # approach and retract (no contact) are left out
+
+
+def test_reduced_chain_loss_gradient_matches_finite_differences_and_the_full_chain(finger_setup):
+    """The joint loss with its chain frames on the batched reduced chain (every frame in one
+    call, gradients by the implicit rule spliced into the eager loss): central differences in
+    log E, log s and the most sensitive regressor weights, and the same terms as the full chain
+    within the reduced model's error."""
+    est, data, reg = finger_setup
+    red = ch.reduced_chain(est, ch.model_params(E_TRUE))
+    # converged far below the differences' step (the default stops at a 1e-6 relative step)
+    tight = ch.ReducedChain({x: (rm, dataclasses.replace(spec, gn_rtol=1e-11, newton=spec.newton._replace(rtol=1e-11)))
+                             for x, (rm, spec) in red.problems.items()}, red.train_s)
+    theta = {"model": ch.model_params(1.4e6, 1.1), "regressor": reg}
+    chain = np.arange(len(data.frames["val"].t))
+    batch = {"regressor": (jnp.asarray(data.X["train"]), jnp.asarray(data.Y["train"])), "sweep": None, "chain": chain}
+
+    def loss_eval(th, r=tight):
+        terms, failed = idf.joint_loss_terms(th, est, data, batch, None, {}, r)
+        assert not failed
+        return sum(terms.values())
+
+    g = jax.grad(loss_eval)(theta)
+    flat, unravel = jax.flatten_util.ravel_pytree(theta)
+    gflat, _ = jax.flatten_util.ravel_pytree(g)
+    off = 2 + jax.flatten_util.ravel_pytree(reg.norm)[0].size
+    picks = [0, 1] + [off + int(i) for i in np.argsort(np.abs(np.asarray(gflat[off:])))[-3:]]
+    for i in picks:
+        h = 1e-5 * max(1.0, abs(float(flat[i])))
+        e = jnp.zeros_like(flat).at[i].set(h)
+        fd = (loss_eval(unravel(flat + e)) - loss_eval(unravel(flat - e))) / (2 * h)
+        assert abs(float(gflat[i]) - float(fd)) <= 1e-5 * max(abs(float(fd)), 1e-8) + 1e-9, (i, gflat[i], fd)
+    full = idf.joint_loss_terms(theta, est, data, batch, None, {})[0]
+    reduced = idf.joint_loss_terms(theta, est, data, batch, None, {}, red)[0]
+    for name in ("chain_markers", "chain_force"):
+        assert abs(float(reduced[name]) - float(full[name])) <= 0.02 * float(full[name]) + 1e-6, name
