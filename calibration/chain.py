@@ -155,6 +155,11 @@ def chain_frame(est: Estimator, mp: ModelParams, target, pressure, pad_x, previo
 
 REDUCED_SAMPLES_PER_POINT = 12  # finger: full-order training solves per contact point
 REDUCED_PREDICTORS = 128        # batched estimator's predictors per inverse problem
+# finger: the basis' projection and ECSW's force-fit tolerances. At the deployment
+# estimator's (1e-4, 1e-4; one contact point: 28 modes, 368 points) the four points' snapshots
+# need 69 modes and 897 points, 15x the arithmetic a Newton step; the reduced chain's distance
+# to the full one is measured in every scoring (experiments.joint_identification)
+POD_TOL, ECSW_TOL = 1e-3, 1e-3
 
 
 @dataclass(frozen=True, eq=False)
@@ -196,7 +201,8 @@ def reduced_chain(est: Estimator, mp: ModelParams, progress: bool = False) -> Re
     for k in range(len(names)):
         samples[k * n:(k + 1) * n, 0] = box.upper[0] * rng.random(n)
         samples[k * n:(k + 1) * n, 1 + k] = box.upper[1] * rng.random(n)
-    base = rd.build_reduced(est.model, spec_all, params, samples=samples, ecsw_tol=1e-4, n_predictors=0,
+    base = rd.build_reduced(est.model, spec_all, params, samples=samples, pod_tol=POD_TOL, ecsw_tol=ECSW_TOL,
+                            n_predictors=0,
                             progress=progress)
     # one inverse problem (the spec's pad is the model's first) re-pointed per contact point by
     # swapping that pad's projected load into the first row, as `Estimator.model_for` does on

@@ -228,7 +228,8 @@ class JointOptions:
     checkpoint_every: int = 5   # also the interval of the selection score
     n_select: int = 12          # selection-block frames scored at step 0 and every checkpoint
     fit_model: bool = True      # False for the strip (E and scale not identified)
-    chain: str = "full"         # "reduced": every fit-block known-load frame on the batched reduced chain
+    chain: str = "full"         # "reduced": the chain frames on the batched reduced chain
+    n_chain_reduced: int = 120  # its frames, spread over the fit blocks' known-load frames (all: None)
 
 
 def _optimizer(opts: JointOptions):
@@ -667,8 +668,7 @@ def joint_fit(theta0: dict, est: ch.Estimator, data: RigData, opts: JointOptions
     if (opts.chain == "reduced") != (red is not None):
         raise ValueError(f"joint fit: options ask for the {opts.chain!r} chain, "
                          f"{'no' if red is None else 'a'} reduced chain given")
-    # the reduced chain takes every fit-block known-load frame, the full one n_chain of them
-    chain = chain_frames(data, None if red is not None else opts.n_chain)
+    chain = chain_frames(data, opts.n_chain_reduced if red is not None else opts.n_chain)
     train_xy = training_set(data)  # FitError on non-finite training frames
     val = data.frames["val"]
     _require_finite("joint fit (chain frames)", "val", chain, val.markers[chain], val.force[chain])

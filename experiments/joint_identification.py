@@ -97,8 +97,10 @@ def checkpoint_path(out_dir: Path, rig: str) -> Path:
 
 
 # per rig: the strip has no frames with known load points (hand pushes only), so its joint
-# steps are regressor steps. A finger chain frame costs ~3 s with its gradient (~0.6 s when
-# theta has not moved), a selection frame ~1 s. Measured alternatives: 8 chain frames, 6
+# steps are regressor steps. A finger full-chain frame costs ~3 s with its gradient (~0.6 s
+# when theta has not moved), a selection frame ~1 s; with --reduced-chain the finger's chain
+# term runs on the batched reduced chain over n_chain_reduced (120) of the fit blocks' 481
+# known-load frames instead. Measured alternatives: 8 chain frames, 6
 # steps at lr 0.03 (14 min in all) overfit its 8 frames (selected on 12 frames, worse test
 # force); 3 random frames a step were noise-dominated. 16 fixed frames x 10 steps (21 min on
 # 2 cores) improved every finger test figure.
@@ -106,18 +108,21 @@ JOINT_OPTIONS = {"strip": dict(steps=10, n_select=24, fit_model=False),
                  "finger": dict(steps=10, n_chain=16, n_select=16, lr_model=0.02)}
 
 
-def run_rig(rig, data_dir, out_dir, stride, steps, key, reduced=True):
+def run_rig(rig, data_dir, out_dir, stride, steps, key, reduced=False, reduced_chain=False):
     from calibration import chain as ch
     from calibration import identify as idf
     from fem_jax import devices as dv
 
     data = idf.prepare(data_dir / f"{rig}_realistic")
-    opts = idf.JointOptions(**(JOINT_OPTIONS[rig] | ({"steps": steps} if steps else {})))
+    opts = idf.JointOptions(**(JOINT_OPTIONS[rig] | ({"steps": steps} if steps else {})
+                               | ({"chain": "reduced"} if reduced_chain and rig == "finger" else {})))
     if checkpoint_path(out_dir, rig).exists():  # one of other data or options fails now, not after the staged fit
         idf.check_checkpoint(checkpoint_path(out_dir, rig), data, opts, key)
     est = ch.make_estimator(rig)
     reg, reg_hist = idf.fit_regressor(data, key)
-    res = {"regressor_loss_final": float(np.mean(reg_hist[-50:]))}
+    res = {"regressor_loss_final": float(np.mean(reg_hist[-50:])), "joint_chain": opts.chain,
+           "joint_chain_frames": int(len(idf.chain_frames(data, opts.n_chain_reduced if opts.chain == "reduced"
+                                                           else opts.n_chain)))}
     if rig == "finger":
         e_fit = idf.fit_E_sweeps(est, data, dv.FINGER_MATERIAL["E"])
         mp = ch.model_params(e_fit["E"], 1.0)
@@ -131,16 +136,16 @@ def run_rig(rig, data_dir, out_dir, stride, steps, key, reduced=True):
         mp = ch.model_params(dv.STRIP_MATERIAL["E"], 1.0)  # not identified (E x scale invariance)
     staged = {"E": float(np.exp(mp.log_E)), "scale": float(np.exp(mp.log_scale)),
               "score": score(rig, est, mp, reg, data, stride, with_camera=True)}
-    red = ch.reduced_chain(est, mp, progress=True) if reduced else None
-    if red:
+    red = ch.reduced_chain(est, mp, progress=True) if reduced or opts.chain == "reduced" else None
+    if reduced:
         staged["score_reduced"] = score_reduced(rig, est, red, mp, reg, data, staged["score"])
         res["reduced_train_s"] = red.train_s
     theta, hist = idf.joint_fit({"model": mp, "regressor": reg}, est, data, opts, key,
-                                checkpoint=checkpoint_path(out_dir, rig))
+                                checkpoint=checkpoint_path(out_dir, rig), red=red if opts.chain == "reduced" else None)
     mpj = theta["model"]
     joint = {"E": float(np.exp(mpj.log_E)), "scale": float(np.exp(mpj.log_scale)), "history": hist,
              "score": score(rig, est, mpj, theta["regressor"], data, stride, with_camera=True)}
-    if red:
+    if reduced:
         joint["score_reduced"] = score_reduced(rig, est, red, mpj, theta["regressor"], data, joint["score"])
     e_none = None
     if rig == "finger":
@@ -195,7 +200,11 @@ def main(argv=None):
     ap.add_argument("--out", type=Path, default=Path("results"))
     ap.add_argument("--stride", type=int, default=8, help="score every n-th test frame (30 Hz / 8 = 3.75 Hz)")
     ap.add_argument("--steps", type=int, default=None, help="joint optimisation steps per rig (default: JOINT_OPTIONS)")
-    ap.add_argument("--no-reduced", action="store_true", help="skip the reduced chain's scoring of every test frame")
+    ap.add_argument("--reduced", action="store_true",
+                    help="also score every test frame on the batched reduced chain (trains it: +2.5 min)")
+    ap.add_argument("--reduced-chain", action="store_true",
+                    help="the finger's joint chain term on the batched reduced chain (120 frames) instead of the "
+                         "full model's 16")
     ap.add_argument("--seed", type=int, default=0, help="PRNG seed of the regressors' training and the joint minibatches")
     args = ap.parse_args(argv)
     jax.config.update("jax_enable_x64", True)
@@ -210,7 +219,8 @@ def main(argv=None):
             idf.read_checkpoint(checkpoint_path(args.out, rig))
     rig_results, e_none = {}, None
     for rig in ("strip", "finger"):
-        res, staged, joint, e = run_rig(rig, args.data, args.out, args.stride, args.steps, key, not args.no_reduced)
+        res, staged, joint, e = run_rig(rig, args.data, args.out, args.stride, args.steps, key, args.reduced,
+                                        args.reduced_chain)
         rig_results[rig] = {"fit": res, "staged": staged, "joint": joint}
         e_none = e if e is not None else e_none
     # ---- scoring step: the only place that opens a truth file
@@ -256,6 +266,8 @@ def main(argv=None):
         # chain frames left out of the joint loss (estimate not CONVERGED), summed over steps
         "joint_chain_frames_failed": {r: sum(s["chain_failed"] for s in rig_results[r]["joint"]["history"]["steps"])
                                       for r in ("strip", "finger")},
+        "joint_chain": {r: f"{rig_results[r]['fit']['joint_chain']}, {rig_results[r]['fit']['joint_chain_frames']} frames"
+                        for r in ("strip", "finger")},
         "seed": args.seed,
         "wall_s": time.time() - t0,
     })

@@ -227,11 +227,22 @@ def reduced_equilibrium(rm: ReducedModel, params: Params, q0: jax.Array | None =
 
 
 def ecsw_select(G: np.ndarray, tol: float, max_pieces: int | None = None):
-    """Greedy non-negative least squares (ECSW): the fewest columns of G (rows, n) and weights
-    xi >= 0 with ||G[:, sel] xi - b|| <= tol ||b||, b = G 1 (every piece at weight 1 is exact).
-    Returns (sel (k,), xi (k,), relative error)."""
+    """Greedy non-negative least squares (ECSW): few columns of G (rows, n) and weights xi >= 0
+    with ||G[:, sel] xi - b|| <= tol ||b||, b = G 1 (every piece at weight 1 is exact).
+    Returns (sel (k,), xi (k,), relative error).
+
+    Two economies keep it fast when G has thousands of rows (many snapshots x modes): the NNLS
+    fits run on G's rows compressed onto its leading left singular vectors (the discarded part
+    below tol / 100 of ||b||), while the stopping test and the returned error use G itself; and
+    each greedy pass adds the best-scoring tenth of the current selection at once (at least
+    one), so the passes grow geometrically (the finger's four contact points took over 7 min of
+    NNLS one piece a pass)."""
     b = G.sum(axis=1)
     nb = np.linalg.norm(b)
+    U, sv, _ = np.linalg.svd(G, full_matrices=False)
+    tail = np.sqrt(np.maximum(np.sum(sv ** 2) - np.cumsum(sv ** 2), 0.0))
+    k = int(np.argmax(tail <= 1e-2 * tol * nb)) + 1 if np.any(tail <= 1e-2 * tol * nb) else len(sv)
+    Gc, bc = U[:, :k].T @ G, U[:, :k].T @ b
     sel, xi, res = np.zeros(0, int), np.zeros(0), b.copy()
     cap = max_pieces or G.shape[1]
     for _ in range(2 * G.shape[1]):
@@ -239,11 +250,12 @@ def ecsw_select(G: np.ndarray, tol: float, max_pieces: int | None = None):
             break
         score = G.T @ res
         score[sel] = -np.inf
-        j = int(np.argmax(score))
-        if score[j] <= 0:
+        add = np.argsort(score)[::-1][:max(1, min(len(sel) // 10, cap - len(sel)))]
+        add = add[score[add] > 0]
+        if not len(add):
             break
-        cand = np.append(sel, j)
-        w, _ = nnls(G[:, cand], b, maxiter=50 * len(cand))
+        cand = np.append(sel, add)
+        w, _ = nnls(Gc[:, cand], bc, maxiter=50 * len(cand))
         keep = w > 0
         sel, xi = cand[keep], w[keep]
         res = b - G[:, sel] @ xi
