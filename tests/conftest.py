@@ -31,3 +31,11 @@ def build_small_finger():
 @pytest.fixture(scope="session")
 def small_finger():
     return build_small_finger()
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _fresh_jax_caches():
+    """Each test module starts without the compiled programs of the ones before (the batched
+    chain's are large): the suite's memory stays that of one module."""
+    yield
+    jax.clear_caches()

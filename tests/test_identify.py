@@ -212,5 +212,8 @@ def test_reduced_chain_loss_gradient_matches_finite_differences_and_the_full_cha
         assert abs(float(gflat[i]) - float(fd)) <= 1e-5 * max(abs(float(fd)), 1e-8) + 1e-9, (i, gflat[i], fd)
     full = idf.joint_loss_terms(theta, est, data, batch, None, {})[0]
     reduced = idf.joint_loss_terms(theta, est, data, batch, None, {}, red)[0]
-    for name in ("chain_markers", "chain_force"):
-        assert abs(float(reduced[name]) - float(full[name])) <= 0.02 * float(full[name]) + 1e-6, name
+    # the terms are mean squares: their roots are RMS errors, which may differ by the reduced model's own
+    # error -- 0.1 % of a marker's distance to the base, 0.5 % of 5 N on the force (in units of FORCE_SCALE)
+    rms = lambda t, name: float(jnp.sqrt(t[name]))
+    assert abs(rms(reduced, "chain_markers") - rms(full, "chain_markers")) <= 0.1
+    assert abs(rms(reduced, "chain_force") - rms(full, "chain_force")) * idf.FORCE_SCALE <= 0.005 * 5.0
