@@ -220,7 +220,6 @@ def qp_step(spec, S, W, e, lam, lb, ub):
 
 def gn_step(rm, spec, params, S, target, lb, ub, tol, load_floor, s: FrameState) -> FrameState:
     """One Gauss-Newton iteration of a frame (see the module docstring)."""
-    known = np.array(spec.known)
     p = est.with_actuation(rm.full, spec, params, s.lam)
     eq_tol = _equilibrium_tol(rm, spec, p, load_floor)
     q, rn, lu = equilibrium_steps(rm, p, s.q, eq_tol, *spec.batch_steps)
@@ -260,10 +259,8 @@ def estimate_frame(rm: ReducedModel, spec: est.InverseSpec, params: Params, S, t
     """One frame from its snapshot predictor to convergence (traceable, vmappable). S
     (n_act,) `inverse.regulariser_weights`; rest (m,) the readout at rest; load_floor [N]:
     the smallest ||f_ext|| the equilibrium tolerance is relative to."""
-    known = np.array(spec.known)
     lb, ub = est.pinned_bounds(spec, known_values)
-    in_range = (jnp.all(jnp.isfinite(target)) & jnp.all(jnp.isfinite(known_values))
-                & jnp.all((known_values >= jnp.asarray(spec.lower)[known]) & (known_values <= jnp.asarray(spec.upper)[known])))
+    in_range = est.frame_input_ok(spec, target, known_values)
     tol = spec.gn_rtol * (jnp.linalg.norm(target - rest) + 1e-9)
     j, lam0 = predict(table, spec, target, known_values)
     lam0 = jnp.clip(lam0, lb, ub)
@@ -277,8 +274,7 @@ def estimate_frame(rm: ReducedModel, spec: est.InverseSpec, params: Params, S, t
                       jnp.full(rest.shape, jnp.nan))
     step = partial(gn_step, rm, spec, params, S, target, lb, ub, tol, load_floor)
     s = jax.lax.while_loop(lambda s: s.status == _RUNNING, step, init)
-    poor = jnp.sqrt(jnp.mean(s.e ** 2)) > spec.poor_fit_factor * spec.noise
-    return s._replace(status=jnp.where((s.status == est.CONVERGED) & poor, est.POOR_FIT, s.status))
+    return s._replace(status=est.with_poor_fit(spec, s.status, s.e))
 
 
 # ---------------------------------------------------------------- the batch

@@ -314,9 +314,7 @@ def gauss_newton(spec: InverseSpec, S, target, known_values, x0, lam0, aux0, res
     the regulariser's weights (`regulariser_weights`).
     Returns (x, lam, iterations, status, effector residual (m,))."""
     lb, ub = pinned_bounds(spec, known_values)
-    in_range = jnp.all(jnp.isfinite(target)) & jnp.all(jnp.isfinite(known_values)) & jnp.all(
-        (known_values >= jnp.asarray(spec.lower)[np.array(spec.known)]) &
-        (known_values <= jnp.asarray(spec.upper)[np.array(spec.known)]))
+    in_range = frame_input_ok(spec, target, known_values)
     tol = spec.gn_rtol * (jnp.linalg.norm(target - rest) + 1e-9)
 
     def body(c):
@@ -341,9 +339,22 @@ def gauss_newton(spec: InverseSpec, S, target, known_values, x0, lam0, aux0, res
     init = (x0, jnp.clip(lam0, lb, ub), 0, jnp.where(in_range, -1, BAD_INPUT), jnp.full(rest.shape[0], jnp.nan), aux0)
     x, lam, k, status, e, _ = jax.lax.while_loop(lambda c: c[3] == -1, body, init)
     # the converged lam satisfies the QP's fixed point: its equilibrium x and residual e match
+    return x, lam, k, with_poor_fit(spec, status, e), e
+
+
+def frame_input_ok(spec: InverseSpec, target, known_values):
+    """True when a frame's target (m,) and known actuation (n_known,) are finite and the
+    latter within the spec's bounds (else the frame is BAD_INPUT); traceable."""
+    known = np.array(spec.known)
+    return (jnp.all(jnp.isfinite(target)) & jnp.all(jnp.isfinite(known_values))
+            & jnp.all((known_values >= jnp.asarray(spec.lower)[known]) & (known_values <= jnp.asarray(spec.upper)[known])))
+
+
+def with_poor_fit(spec: InverseSpec, status, e):
+    """status, with a CONVERGED frame whose effector residual e (m,) has an RMS above
+    spec.poor_fit_factor x spec.noise marked POOR_FIT; traceable."""
     poor = jnp.sqrt(jnp.mean(e ** 2)) > spec.poor_fit_factor * spec.noise
-    status = jnp.where((status == CONVERGED) & poor, POOR_FIT, status)
-    return x, lam, k, status, e
+    return jnp.where((status == CONVERGED) & poor, POOR_FIT, status)
 
 
 def residual_noise(effector_residuals) -> float:
