@@ -21,6 +21,8 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
 from fem_jax import devices as dv
@@ -89,30 +91,34 @@ def aligned_frames(rec: Recording, camera: dict) -> Frames:
     return Frames(t, R, markers, pressure, force, pad, pads)
 
 
-def _tangents(P: np.ndarray) -> np.ndarray:
+def _tangents(P, xp):
     """Unit tangents (..., k, 2) at the interior vertices 1..k of polylines P (..., k + 2, 2)
-    (the last vertex needs a neighbour beyond it), by the non-uniform three-point parabola."""
+    (the last vertex needs a neighbour beyond it), by the non-uniform three-point parabola;
+    xp the array module (numpy or jax.numpy)."""
     a, b, c = P[..., :-2, :], P[..., 1:-1, :], P[..., 2:, :]
-    h1 = np.linalg.norm(b - a, axis=-1, keepdims=True)
-    h2 = np.linalg.norm(c - b, axis=-1, keepdims=True)
+    h1 = xp.linalg.norm(b - a, axis=-1, keepdims=True)
+    h2 = xp.linalg.norm(c - b, axis=-1, keepdims=True)
     d = (h1 ** 2 * (c - b) + h2 ** 2 * (b - a)) / (h1 * h2 * (h1 + h2))
-    return d / np.linalg.norm(d, axis=-1, keepdims=True)
+    return d / xp.linalg.norm(d, axis=-1, keepdims=True)
 
 
-def nominal_shape_vector(rig: str, markers: np.ndarray) -> np.ndarray:
+def nominal_shape_vector(rig: str, markers):
     """The estimator's target vector from marker positions (n, n_markers, 2) [m] (see module
-    docstring): strip (n, 8) angles [rad]; finger (n, 16) flattened (x, z) positions [m]."""
-    markers = np.asarray(markers, float)
+    docstring): strip (n, 8) angles [rad]; finger (n, 16) flattened (x, z) positions [m]. A
+    JAX array in gives a JAX array out, traceable (the diagnosis differentiates it with
+    respect to marker offsets); anything else is computed in numpy float64."""
+    xp = jnp if isinstance(markers, jax.Array) else np
+    markers = markers if xp is jnp else np.asarray(markers, float)
     n_sensor = 8
-    base = np.broadcast_to(base_point(rig), markers[:, :1].shape)
-    poly = np.concatenate([base, markers], axis=1)  # base, m0 .. m_last
-    if poly.shape[1] < n_sensor + 2:
+    if markers.shape[1] < n_sensor + 1:
         raise ValueError(f"need at least {n_sensor + 1} markers for the shape vector, got {markers.shape[1]}")
-    tan = _tangents(poly[:, : n_sensor + 2])  # at m0 .. m7
+    base = xp.broadcast_to(xp.asarray(base_point(rig)), markers[:, :1].shape)
+    poly = xp.concatenate([base, markers], axis=1)  # base, m0 .. m_last
+    tan = _tangents(poly[:, : n_sensor + 2], xp)  # at m0 .. m7
     if rig == "strip":
-        return np.arctan2(tan[..., 1], tan[..., 0])
+        return xp.arctan2(tan[..., 1], tan[..., 0])
     if rig == "finger":
-        normal = np.stack([-tan[..., 1], tan[..., 0]], -1)
+        normal = xp.stack([-tan[..., 1], tan[..., 0]], -1)
         sensor = markers[:, :n_sensor] - dv.FingerGeometry().base_thickness / 2 * normal
-        return sensor.reshape(len(markers), -1)
+        return sensor.reshape(markers.shape[0], -1)
     raise ValueError(f"unknown rig {rig!r}")

@@ -85,13 +85,15 @@ def _status_names(status) -> list[str]:
 class RigData:
     """A dataset prepared for identification (never its truth file): frames per session,
     nominal shape vectors Y (n, m), regressor inputs X, and `valid` the frames that have a
-    regressor input (the strip's first WINDOW - 1 frames have no full window)."""
+    regressor input (the strip's first WINDOW - 1 frames have no full window); `recordings`
+    the loaded sessions (their streams at their own rates, for models of the streams' clocks)."""
 
     rig: str
     frames: dict
     Y: dict
     X: dict
     valid: dict
+    recordings: dict = dataclasses.field(default_factory=dict)
 
 
 def prepare(path) -> RigData:
@@ -107,7 +109,7 @@ def prepare(path) -> RigData:
         else:
             X[s] = f.resistance
             valid[s] = np.arange(len(f.t))
-    return RigData(d.rig, frames, Y, X, valid)
+    return RigData(d.rig, frames, Y, X, valid, dict(d.recordings))
 
 
 def regressor_targets(params, data: RigData, session: str) -> np.ndarray:
@@ -212,6 +214,25 @@ def fit_scale(est: ch.Estimator, mp: ch.ModelParams, targets, frames: Frames, id
                        f"frames estimated; failed frames {rg.listed(np.asarray(idx)[~ok])} "
                        f"(status {sorted(set(_status_names(status[~ok])))})")
     return s
+
+
+def staged_calibration(est: ch.Estimator, data: RigData, key, stride: int = 8):
+    """The staged calibration (module docstring, steps 1-3): (regressor params, ModelParams,
+    info {"regressor_loss_final", "sweep_marker_rms_m" (finger)}). The strip's E and scale stay
+    nominal (not identified: no force data, gravity off)."""
+    from fem_jax import devices as dv
+
+    reg, hist = fit_regressor(data, key)
+    info = {"regressor_loss_final": float(np.mean(hist[-50:]))}
+    if data.rig != "finger":
+        return reg, ch.model_params(dv.STRIP_MATERIAL["E"], 1.0), info
+    e_fit = fit_E_sweeps(est, data, dv.FINGER_MATERIAL["E"])
+    val = data.frames["val"]
+    idx = contact_frames(val, stride)
+    targets = regressor_targets(reg, data, "val")[np.searchsorted(data.valid["val"], idx)]
+    s = fit_scale(est, ch.model_params(e_fit["E"], 1.0), targets, val, idx)
+    info["sweep_marker_rms_m"] = e_fit["marker_rms_m"]
+    return reg, ch.model_params(e_fit["E"], s), info
 
 
 # ---------------------------------------------------------------- the joint fit

@@ -39,8 +39,8 @@ import optax
 
 __all__ = [
     "FINGER_DROPOUT", "STRIP_DROPOUT", "Conv", "Dense", "FingerMLP", "Normalisation", "StripCNN",
-    "apply", "fit", "fit_normalisation", "identity_normalisation", "init_finger_mlp", "init_strip_cnn",
-    "listed", "mse_loss", "nonfinite_samples", "windows",
+    "apply", "features", "fit", "fit_normalisation", "identity_normalisation", "init_finger_mlp", "init_strip_cnn",
+    "listed", "mse_loss", "nonfinite_samples", "output_layer", "windows",
 ]
 
 STRIP_DROPOUT = 0.5  # after the conv layer (the paper's)
@@ -223,18 +223,18 @@ def _standardise(norm: Normalisation, x):
     return (jnp.log(x) - norm.x_mean) / norm.x_std
 
 
-def _strip_forward(p: StripCNN, z, key, train):
-    # z: (batch, window, n_seg) normalised -> (batch, n_out) normalised
+def _strip_features(p: StripCNN, z, key, train):
+    # z: (batch, window, n_seg) normalised -> (batch, n_flat) the output layer's inputs
     h = jax.lax.conv_general_dilated(z[..., None], p.conv.w, window_strides=(1, 1), padding="VALID",
                                      dimension_numbers=("NHWC", "HWIO", "NHWC"))
     h = jax.nn.relu(h + p.conv.b)
     h = _dropout(h, STRIP_DROPOUT, jax.random.uniform(key, h.shape) if train else None)
-    return h.reshape(h.shape[0], -1) @ p.out.w + p.out.b
+    return h.reshape(h.shape[0], -1)
 
 
-def _finger_forward(p: FingerMLP, z, key, train):
-    # z: (batch, n_seg) normalised -> (batch, n_out) normalised
-    *hidden, last = p.layers
+def _finger_features(p: FingerMLP, z, key, train):
+    # z: (batch, n_seg) normalised -> (batch, last hidden width) the output layer's inputs
+    hidden = p.layers[:-1]
     widths = [layer.b.shape[0] for layer in hidden]
     if train:  # one draw for all the dropout layers, split per layer (one random program to compile)
         us = jnp.split(jax.random.uniform(key, (z.shape[0], sum(widths))), np.cumsum(widths)[:-1], axis=1)
@@ -242,7 +242,22 @@ def _finger_forward(p: FingerMLP, z, key, train):
         us = [None] * len(hidden)
     for layer, u in zip(hidden, us):
         z = _dropout(jax.nn.relu(z @ layer.w + layer.b), FINGER_DROPOUT, u)
-    return z @ last.w + last.b
+    return z
+
+
+def output_layer(params: StripCNN | FingerMLP) -> Dense:
+    """The regressor's last (linear) layer: targets = y_mean + y_std * (features @ w + b)."""
+    return params.out if isinstance(params, StripCNN) else params.layers[-1]
+
+
+def features(params: StripCNN | FingerMLP, x) -> jax.Array:
+    """The inputs (batch, n_features) of the output layer for resistances x (as for `apply`),
+    dropout off: the part of the regressor the diagnosis holds fixed while it refits the
+    output layer."""
+    _check_input(params, x)
+    norm = jax.tree_util.tree_map(jax.lax.stop_gradient, params.norm)
+    forward = _strip_features if isinstance(params, StripCNN) else _finger_features
+    return forward(params, _standardise(norm, x), None, False)
 
 
 def _check_input(params, x):
@@ -274,8 +289,9 @@ def apply(params: StripCNN | FingerMLP, x, *, key=None, train: bool = False) -> 
         raise ValueError("apply: train=True needs a PRNG key for dropout")
     norm = jax.tree_util.tree_map(jax.lax.stop_gradient, params.norm)  # data, not a weight
     z = _standardise(norm, x)
-    forward = _strip_forward if isinstance(params, StripCNN) else _finger_forward
-    return norm.y_mean + norm.y_std * forward(params, z, key, train)
+    forward = _strip_features if isinstance(params, StripCNN) else _finger_features
+    last = output_layer(params)
+    return norm.y_mean + norm.y_std * (forward(params, z, key, train) @ last.w + last.b)
 
 
 def mse_loss(params: StripCNN | FingerMLP, x, y, key=None, train: bool = False) -> jax.Array:

@@ -119,21 +119,10 @@ def run_rig(rig, data_dir, out_dir, stride, steps, key, reduced=False, reduced_c
     if checkpoint_path(out_dir, rig).exists():  # one of other data or options fails now, not after the staged fit
         idf.check_checkpoint(checkpoint_path(out_dir, rig), data, opts, key)
     est = ch.make_estimator(rig)
-    reg, reg_hist = idf.fit_regressor(data, key)
-    res = {"regressor_loss_final": float(np.mean(reg_hist[-50:])), "joint_chain": opts.chain,
+    reg, mp, info = idf.staged_calibration(est, data, key, stride)
+    res = {**info, "joint_chain": opts.chain,
            "joint_chain_frames": int(len(idf.chain_frames(data, opts.n_chain_reduced if opts.chain == "reduced"
                                                            else opts.n_chain)))}
-    if rig == "finger":
-        e_fit = idf.fit_E_sweeps(est, data, dv.FINGER_MATERIAL["E"])
-        mp = ch.model_params(e_fit["E"], 1.0)
-        val = data.frames["val"]
-        idx = idf.contact_frames(val, stride)
-        targets = idf.regressor_targets(reg, data, "val")[np.searchsorted(data.valid["val"], idx)]
-        s = idf.fit_scale(est, mp, targets, val, idx)
-        mp = ch.model_params(e_fit["E"], s)
-        res["sweep_marker_rms_m"] = e_fit["marker_rms_m"]
-    else:
-        mp = ch.model_params(dv.STRIP_MATERIAL["E"], 1.0)  # not identified (E x scale invariance)
     staged = {"E": float(np.exp(mp.log_E)), "scale": float(np.exp(mp.log_scale)),
               "score": score(rig, est, mp, reg, data, stride, with_camera=True)}
     red = ch.reduced_chain(est, mp, progress=True) if reduced or opts.chain == "reduced" else None

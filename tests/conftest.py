@@ -4,7 +4,10 @@ import jax
 jax.config.update("jax_enable_x64", True)
 
 
+import contextlib  # noqa: E402
+import os  # noqa: E402
 import pathlib  # noqa: E402
+import sys  # noqa: E402
 import tempfile  # noqa: E402
 
 import pytest  # noqa: E402
@@ -39,3 +42,26 @@ def _fresh_jax_caches():
     chain's are large): the suite's memory stays that of one module."""
     yield
     jax.clear_caches()
+
+
+_WATCHERS: list[list] = []
+
+
+def _audit(event, args):
+    if _WATCHERS and event in ("open", "os.listdir", "os.scandir") and isinstance(args[0], (str, bytes, os.PathLike)):
+        _WATCHERS[-1].append((event, os.fsdecode(args[0])))
+
+
+@contextlib.contextmanager
+def file_access():
+    """The files opened and directories listed inside the block (PEP 578 audit events). An audit
+    hook cannot be removed, so it is installed once, on first use, and idles outside the block."""
+    if not hasattr(file_access, "installed"):
+        sys.addaudithook(_audit)
+        file_access.installed = True
+    events = []
+    _WATCHERS.append(events)
+    try:
+        yield events
+    finally:
+        _WATCHERS.pop()

@@ -1,18 +1,15 @@
 """Dataset format: write → load round trips, never-overwrite and atomic writes, every rejection names
 its file and field, truth.json is never touched, the sensor board's serial line format."""
-import contextlib
 import copy
 import json
-import os
 import re
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
 
 from calibration import dataset as ds
 from calibration.dataset import DatasetError, SerialFormatError
+from conftest import file_access
 
 BOARD = {"vcc_v": 3.3, "r_ref_ohm": 10_000.0, "adc_bits": 12, "rate_hz": 30.0, "divider": "sensor_low"}
 RATES = {"sensor": 30.0, "camera": 30.0, "pressure": 100.0, "force": 100.0}
@@ -295,29 +292,6 @@ def test_dataset_rejects_inconsistent_recordings(tmp_path):
         ds.write_dataset(tmp_path / "set", {"rig": "strip", "description": ""}, {**CAMERA, "K": [1.0]},
                          {"train": recording()})
     assert list(tmp_path.iterdir()) == []
-
-
-_WATCHERS: list[list] = []
-
-
-def _audit(event, args):
-    if _WATCHERS and event in ("open", "os.listdir", "os.scandir") and isinstance(args[0], (str, bytes, os.PathLike)):
-        _WATCHERS[-1].append((event, os.fsdecode(args[0])))
-
-
-@contextlib.contextmanager
-def file_access():
-    """The files opened and directories listed inside the block (PEP 578 audit events). An audit
-    hook cannot be removed, so it is installed once, on first use, and idles outside the block."""
-    if not hasattr(file_access, "installed"):
-        sys.addaudithook(_audit)
-        file_access.installed = True
-    events = []
-    _WATCHERS.append(events)
-    try:
-        yield events
-    finally:
-        _WATCHERS.pop()
 
 
 @pytest.mark.parametrize("truth", ["garbage", "directory"])

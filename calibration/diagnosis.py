@@ -1,0 +1,776 @@
+"""Sim-to-real gap diagnosis: where a calibrated chain disagrees with recordings, which unmodelled
+effect explains it, and how far the held-out gap shrinks once that effect is in the model.
+
+The chain is the calibration's (calibration.chain on the batched reduced model): resistances ->
+regressor -> shape targets -> estimate -> markers and (finger) force. Its residual on a frame is
+
+    r_t = [(markers_t - camera_t) / MARKER_SCALE, (F_hat_t - F_t) / FORCE_SCALE]   (finger: force)
+
+over the frames whose base estimate CONVERGED (the same frames for every model compared).
+
+**Candidate effects** (`CANDIDATES`) are extensions of *this* model, written from what a modeller
+knows of such rigs, not from the synthetic lab. Each has a few parameters whose zero means
+"absent" (the extended chain at zero is the base chain exactly, tested) and acts at one stage:
+- readings (before the regressor, on each session's resistance sequence): `time_offset`
+  (the sensor stream read at t + delta, from its own samples), `sensor_drift` (a drift of
+  log R per minute since the session start, and a relaxation: a high-pass part of log R with
+  time constant RELAX_TAU_S scaled by an amplitude), `sensor_hysteresis` (one play operator per
+  segment on log R whose width is a fraction of that segment's spread: the reading is
+  corrected by its lag), `sensor_coupling` (neighbouring segments' resistances mixed by c: the
+  correction subtracts c times the segment graph's Laplacian);
+- measurements: `marker_offsets` (a constant in-plane offset per marker, taken off the camera
+  markers, in the regressor's training targets too), `ft_bias_drift` (the force sensor's bias
+  and drift per minute), the force and pressure streams' `time_offset`;
+- mechanics: `gravity` (a mount tilt putting g sin(tilt) into the bending plane).
+Effects not modelled here yet (viscoelastic, material_stiffening, clamp_compliance,
+contact_location, wall_thickness, discretisation) are listed as `untested`, never as absent.
+
+**The regressor re-adapts.** A sensor effect changes the regressor's training inputs too: the
+regressor's output layer is a profile, refitted in closed form (ridge, RIDGE) on the training
+session under each candidate, so that an effect the regressor's output layer would absorb in
+calibration is not credited twice: targets(phi) use W0 + M(phi) - M(0), M the ridge solution,
+W0 the calibrated layer (at phi = 0 exactly the calibration's regressor). The finger's log E
+and log scale are nuisance parameters of the score and of every fit.
+
+**Screening: the score test.** At the null the gradient of the fit split's loss
+L = 1/2 sum_t |r_t|^2 is u = sum_t J_t^T r_t (J = dr/dphi by implicit differentiation of the
+reduced chain and jacfwd of the readings, the regressor's profile and the measurements), with
+the nuisance columns projected out of J. Frames at 30 Hz are correlated, so u is summed per
+BLOCK_S block, each parameter studentised by its blocks' spread, and the null distribution is
+that of random sign flips of whole blocks (a 20 s session has 10 blocks: too few for a
+chi-square with an estimated variance); a single non-negative parameter is tested one-sided. A candidate passes the screen at p < ALPHA /
+(number tested), Bonferroni.
+
+**Fit, held-out verdict, forward selection.** A passing candidate is fitted (Gauss-Newton on the
+fit split, with the already named effects and the nuisance) and scored on the held-out split:
+`present` needs the screen and a held-out reduction of the mean squared gap of at least
+MIN_REDUCTION; the strongest present effect is switched on and the rest re-screened (greedy
+forward selection, held-out stopping). Otherwise an effect whose fitted interval (95 %, block
+sandwich covariance) lies inside its RELEVANCE (a magnitude too small to matter) is `absent`;
+one whose interval reaches past it is `not_detectable` at this noise level. These thresholds are
+fixed here, before any validation run.
+
+**Where.** The held-out residual's shares by marker (along the body), by phase (loading /
+unloading), rate, time since the session start, at zero load, and (finger) by pressure and force
+level; and split between the sensor path (regressor) and the mechanics (the camera's own shape
+vector as the target). Each share with a block-bootstrap interval (BLOCK_S blocks resampled).
+"""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from functools import partial
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from fem_jax import batch as bt
+from fem_jax.estimator import Status
+
+from . import chain as ch
+from . import identify as idf
+from . import regressors as rg
+from .frames import nominal_shape_vector
+
+BLOCK_S = 2.0  # [s] correlation blocks of the score's variance and of the bootstrap
+ALPHA = 0.05  # family-wise level of the screen (Bonferroni over the candidates tested)
+MIN_REDUCTION = 0.03  # a present effect cuts the held-out mean squared gap by at least 3 %
+RIDGE = 1e-2  # the output layer's profile: ridge weight relative to mean feature energy
+RELAX_TAU_S = 5.0  # [s] the relaxation's time constant (carbon-ink gauges: seconds)
+GRAVITY = 9.81  # [m/s^2]
+FIT_ITERS = 5  # Gauss-Newton iterations of a candidate's fit
+N_BOOT = 200  # bootstrap resamples of the shares
+MAX_EFFECTS = 4  # forward selection stops after this many present effects
+MAX_LOST = 0.01  # a present effect may leave at most 1 % of the held-out frames unestimated
+UNTESTED = ("viscoelastic", "material_stiffening", "clamp_compliance", "contact_location", "wall_thickness",
+            "discretisation")
+
+
+class Candidate(NamedTuple):
+    """A model extension: its parameter names, units, RELEVANCE (per parameter: a magnitude
+    below which the effect does not matter, the 'absent' bound) and whether all its parameters
+    are >= 0 (one-sided test, fit clipped at 0)."""
+
+    name: str
+    params: tuple
+    units: tuple
+    relevance: tuple
+    nonnegative: bool = False
+
+
+def candidates(rig: str, n_markers: int) -> tuple[Candidate, ...]:
+    """The candidate effects that apply to the rig (the finger adds its force and pressure
+    streams). Relevance: 10 ms (a third of a camera frame); 1 % of a segment's spread for the
+    hysteresis' width and the coupling; relaxation 2 % and drift 0.5 %/min of log R; 0.1 mm a
+    marker axis; 1 deg of tilt; 0.02 N and 0.02 N/min of force bias and drift."""
+    streams = ("sensor", "pressure", "force") if rig == "finger" else ("sensor",)
+    out = [
+        Candidate("sensor_hysteresis", ("width",), ("-",), (0.01,), True),
+        Candidate("sensor_drift", ("relax_amplitude", "drift_per_min"), ("-", "1/min"), (0.02, 0.005)),
+        Candidate("sensor_coupling", ("c",), ("-",), (0.01,), True),
+        Candidate("time_offset", tuple(f"{s}_s" for s in streams), ("s",) * len(streams), (0.01,) * len(streams)),
+        Candidate("marker_offsets", tuple(f"m{k}_{a}" for k in range(n_markers) for a in "xz"),
+                  ("m",) * 2 * n_markers, (1e-4,) * 2 * n_markers),
+        Candidate("gravity", ("tilt_deg",), ("deg",), (1.0,)),
+    ]
+    if rig == "finger":
+        out.append(Candidate("ft_bias_drift", ("bias_n", "drift_n_per_min"), ("N", "N/min"), (0.02, 0.02)))
+    return tuple(out)
+
+
+class Layout(NamedTuple):
+    """Where each candidate's parameters sit in the one parameter vector phi (P,)."""
+
+    cands: tuple
+
+    @property
+    def size(self) -> int:
+        return sum(len(c.params) for c in self.cands)
+
+    @property
+    def slices(self) -> dict:
+        """{candidate name: slice of phi}, in the candidates' order."""
+        ends = np.cumsum([0] + [len(c.params) for c in self.cands])
+        return {c.name: slice(int(a), int(b)) for c, a, b in zip(self.cands, ends[:-1], ends[1:])}
+
+    def get(self, phi, name):
+        s = self.slices.get(name)
+        return jnp.zeros(0) if s is None else phi[s]
+
+
+def layout(cands) -> Layout:
+    return Layout(tuple(cands))
+
+
+# ---------------------------------------------------------------- the sessions' data
+
+
+class Session(NamedTuple):
+    """One session's arrays for the diagnosis (JAX, float64): t (n,) camera times [s]; rows (n_v,)
+    the frames with a regressor input; sensor_t (n_s,), sensor_R (n_s, n_seg) the sensor stream on
+    its own clock [s, ohm]; markers (n, K, 2) [m]; pressure_t, pressure (finger) and force_t,
+    force: their streams (empty where not recorded); pad_x (n,) contact point [m] (finger)."""
+
+    t: jax.Array
+    rows: np.ndarray
+    sensor_t: jax.Array
+    sensor_R: jax.Array
+    markers: jax.Array
+    pressure_t: jax.Array
+    pressure: jax.Array
+    force_t: jax.Array
+    force: jax.Array
+    pad_x: np.ndarray
+
+
+def session(data: idf.RigData, name: str) -> Session:
+    rec, f = data.recordings[name], data.frames[name]
+    st = rec.streams
+    a = lambda v: jnp.asarray(np.asarray(v, float))
+    empty = jnp.zeros(0)
+    pad_x = np.array(f.pads)[f.pad] if f.pads else np.zeros(len(f.t))
+    return Session(a(f.t), np.asarray(data.valid[name]), a(st["sensor"]["t"]), a(rec.resistance_ohm), a(f.markers),
+                   a(st["pressure"]["t"]) if "pressure" in st else empty,
+                   a(st["pressure"]["pressure_pa"]) if "pressure" in st else empty,
+                   a(st["force"]["t"]) if "force" in st else empty,
+                   a(st["force"]["force_n"]) if "force" in st else empty, pad_x)
+
+
+def _interp(t, ts, values):
+    """Linear interpolation of a stream (ts (n_s,), values (n_s,) or (n_s, c)) at t (n,)."""
+    if values.ndim == 1:
+        return jnp.interp(t, ts, values)
+    return jax.vmap(lambda v: jnp.interp(t, ts, v), in_axes=1, out_axes=1)(values)
+
+
+def _play(x, width):
+    """A play (backlash) operator along time on each column of x (n, c) with half-widths
+    width (c,): y_t = clip(y_{t-1}, x_t - w, x_t + w), y_0 = x_0 -- the output lags the input
+    by w once it moves."""
+    def step(y, xt):
+        y = jnp.clip(y, xt - width, xt + width)
+        return y, y
+    return jnp.concatenate([x[:1], jax.lax.scan(step, x[0], x[1:])[1]])
+
+
+def _lowpass(x, dt, tau):
+    """First-order low-pass (time constant tau [s]) along time of x (n, c) sampled at steps dt (n-1,)."""
+    def step(y, inp):
+        xt, h = inp
+        a = h / (tau + h)
+        y = y + a * (xt - y)
+        return y, y
+    return jnp.concatenate([x[:1], jax.lax.scan(step, x[0], (x[1:], dt))[1]])
+
+
+def readings(lay: Layout, phi, s: Session, spread) -> jax.Array:
+    """The session's resistances (n, n_seg) [ohm] at the camera frames as the extended sensor
+    model corrects them (phi = 0: the stream interpolated at the camera times, as
+    calibration.frames does). spread (n_seg,): each segment's log-R spread on the training
+    session (the hysteresis width's unit)."""
+    delay = lay.get(phi, "time_offset")
+    t = s.t + (delay[0] if delay.size else 0.0)
+    x = jnp.log(_interp(t, s.sensor_t, s.sensor_R))
+    drift = lay.get(phi, "sensor_drift")
+    if drift.size:
+        a, rate = drift[0], drift[1]
+        x = x - rate * (s.t - s.t[0])[:, None] / 60.0
+        x = x - a * (x - _lowpass(x, jnp.diff(s.t), RELAX_TAU_S))
+    hyst = lay.get(phi, "sensor_hysteresis")
+    if hyst.size:  # the reading lags by the play's width: lead it by as much
+        x = 2.0 * x - _play(x, hyst[0] * spread)
+    R = jnp.exp(x)
+    coup = lay.get(phi, "sensor_coupling")
+    if coup.size:
+        lap = jnp.zeros_like(R).at[:, 1:].add(R[:, :-1] - R[:, 1:]).at[:, :-1].add(R[:, 1:] - R[:, :-1])
+        R = R - coup[0] * lap
+    return R
+
+
+def regressor_input(rig: str, R):
+    return rg.windows(R, idf.WINDOW) if rig == "strip" else R
+
+
+def camera_markers(lay: Layout, phi, s: Session) -> jax.Array:
+    """Camera markers (n, K, 2) [m] with the modelled constant offsets taken off."""
+    off = lay.get(phi, "marker_offsets")
+    return s.markers - off.reshape(-1, 2) if off.size else s.markers
+
+
+def measured_force(lay: Layout, phi, s: Session) -> jax.Array:
+    """The force-torque reading (n,) [N] at the camera frames, corrected for its modelled
+    offset in time, bias and drift (zeros where no force was recorded)."""
+    if not s.force.size:
+        return jnp.zeros_like(s.t)
+    delay = lay.get(phi, "time_offset")
+    F = jnp.interp(s.t + (delay[2] if delay.size > 2 else 0.0), s.force_t, s.force)
+    bd = lay.get(phi, "ft_bias_drift")
+    if bd.size:
+        F = F - bd[0] - bd[1] * (s.t - s.t[0]) / 60.0
+    return F
+
+
+def known_pressure(lay: Layout, phi, s: Session, lo, hi) -> jax.Array:
+    """The chamber pressure (n,) [Pa] at the camera frames (its stream at t + delta), clipped to
+    the estimator's range as calibration.chain.measured_pressure does within its noise band."""
+    if not s.pressure.size:
+        return jnp.zeros_like(s.t)
+    delay = lay.get(phi, "time_offset")
+    return jnp.clip(jnp.interp(s.t + (delay[1] if delay.size > 1 else 0.0), s.pressure_t, s.pressure), lo, hi)
+
+
+def model_params(est: ch.Estimator, lay: Layout, phi, nuisance):
+    """fem_jax Params for nuisance (log E, log scale) and the mount tilt."""
+    p = ch.fem_params(est, ch.ModelParams(nuisance[0], nuisance[1]))
+    tilt = lay.get(phi, "gravity")
+    if tilt.size:
+        p = p._replace(gravity=jnp.stack([0.0, 0.0, -GRAVITY * jnp.sin(jnp.deg2rad(tilt[0]))]))
+    return p
+
+
+# ---------------------------------------------------------------- the chain and its Jacobians
+
+
+@dataclass(frozen=True, eq=False)
+class Context:
+    """Everything the diagnosis holds fixed: the estimator and its reduced chain, the calibrated
+    regressor, the calibrated (log E, log scale), the sessions, and the candidates' layout."""
+
+    est: ch.Estimator
+    red: ch.ReducedChain
+    reg: object
+    nuisance0: jax.Array
+    sessions: dict
+    lay: Layout
+    spread: jax.Array
+    M0: jax.Array
+
+    @property
+    def rig(self) -> str:
+        return self.est.rig
+
+
+def _profile_solution(ctx_reg, rig, lay: Layout, phi, train: Session, spread) -> jax.Array:
+    """Ridge solution M(phi) ((n_feat + 1), m) of the regressor's output layer on the training
+    session under phi, in normalised target units (last row: the bias)."""
+    R = readings(lay, phi, train, spread)
+    H = rg.features(ctx_reg, regressor_input(rig, R))
+    Y = nominal_shape_vector(rig, camera_markers(lay, phi, train))[train.rows]
+    norm = ctx_reg.norm
+    Yn = (Y - norm.y_mean) / norm.y_std
+    Ha = jnp.concatenate([H, jnp.ones((H.shape[0], 1))], 1)
+    lam = RIDGE * jnp.mean(jnp.sum(H * H, 1))
+    reg = lam * jnp.ones(Ha.shape[1]).at[-1].set(0.0)
+    return jnp.linalg.solve(Ha.T @ Ha + jnp.diag(reg), Ha.T @ Yn)
+
+
+@partial(jax.jit, static_argnames=("rig", "lay"))
+def _targets(reg, rig, lay: Layout, phi, train: Session, s: Session, spread, M0):
+    """Regressor targets (n_v, m) of session s under phi, its output layer profiled (module
+    docstring): W0 + M(phi) - M(0)."""
+    last = rg.output_layer(reg)
+    dM = _profile_solution(reg, rig, lay, phi, train, spread) - M0
+    H = rg.features(reg, regressor_input(rig, readings(lay, phi, s, spread)))
+    out = H @ (last.w + dM[:-1]) + last.b + dM[-1]
+    return reg.norm.y_mean + reg.norm.y_std * out
+
+
+_targets_jacobian = jax.jit(jax.jacfwd(_targets, argnums=3), static_argnames=("rig", "lay"))
+
+
+def targets(ctx: Context, phi, name: str, jacobian: bool = False):
+    """Session `name`'s regressor targets (n_v, m) under phi, or their Jacobian (n_v, m, P)."""
+    fn = _targets_jacobian if jacobian else _targets
+    return fn(ctx.reg, ctx.rig, ctx.lay, phi, ctx.sessions["train"], ctx.sessions[name], ctx.spread, ctx.M0)
+
+
+def make_context(est, red, reg, mp: ch.ModelParams, data: idf.RigData, cands=None) -> Context:
+    cands = candidates(data.rig, data.frames["train"].markers.shape[1]) if cands is None else cands
+    lay = layout(cands)
+    sessions = {s: session(data, s) for s in data.frames}
+    spread = jnp.asarray(np.log(data.frames["train"].resistance).std(axis=0))
+    phi0 = jnp.zeros(lay.size)
+    M0 = _profile_solution(reg, data.rig, lay, phi0, sessions["train"], spread)
+    return Context(est, red, reg, jnp.stack([mp.log_E, mp.log_scale]), sessions, lay, spread, M0)
+
+
+def _groups(ctx: Context, s: Session, rows):
+    if ctx.rig == "strip":
+        return [(None, np.arange(len(rows)))]
+    pad_x = s.pad_x[rows]
+    return [(x, np.flatnonzero(np.abs(pad_x - x) <= 1e-4)) for x in ctx.red.problems]
+
+
+@partial(jax.jit, static_argnames=("spec",))
+def _outputs_jvp(rm, spec, params, targets_, known, result, d_params, d_targets, d_known):
+    """Force (n,) and markers (n, K, 2) of converged batch estimates `result`, and their
+    derivatives along D tangent directions at once (d_params: Params with leading axis D,
+    d_targets (D, n, m), d_known (D, n, n_known)): vmapped over the directions, so the primal
+    work is done once."""
+    f = lambda p, t, k: bt.implicit_batch(rm, spec, p, t, k, result)
+    lam, mk = f(params, targets_, known)
+    tangent = lambda dp, dt, dk: jax.jvp(f, (params, targets_, known), (dp, dt, dk))[1]
+    dlam, dmk = jax.vmap(tangent)(d_params, d_targets, d_known)
+    return lam[:, -1], mk[:, :, (0, 2)], dlam[:, :, -1], dmk[:, :, :, (0, 2)]
+
+
+class Evaluation(NamedTuple):
+    """One session's residual and its Jacobian: r (n_v, d) [MARKER_SCALE, FORCE_SCALE units],
+    J (n_v, d, P) = dr/dphi, N (n_v, d, 2) = dr/d(log E, log scale), ok (n_v,) converged."""
+
+    r: np.ndarray
+    J: np.ndarray | None
+    N: np.ndarray | None
+    ok: np.ndarray
+
+
+def evaluate(ctx: Context, phi, nuisance, name: str, jacobian: bool = True, use_camera_targets: bool = False):
+    """The extended chain on session `name`'s frames with a regressor input, at phi (P,) and
+    nuisance (log E, log scale). use_camera_targets: the mechanics alone (the camera's shape
+    vector as the target, no regressor). Returns an Evaluation (J, N None unless jacobian)."""
+    lay, s = ctx.lay, ctx.sessions[name]
+    rows = s.rows
+    phi = jnp.asarray(phi, float)
+    nuisance = jnp.asarray(nuisance, float)
+    if use_camera_targets:
+        tg = nominal_shape_vector(ctx.rig, camera_markers(lay, phi, s))[rows]
+        dtg = jax.jacfwd(lambda p: nominal_shape_vector(ctx.rig, camera_markers(lay, p, s))[rows])(phi) \
+            if jacobian else None
+    else:
+        tg = targets(ctx, phi, name)
+        dtg = targets(ctx, phi, name, jacobian=True) if jacobian else None   # (n_v, m, P)
+    cam = camera_markers(lay, phi, s)[rows]
+    finger = ctx.rig == "finger"
+    lo, hi = ctx.est.spec.lower[0], ctx.est.spec.upper[0]
+    known = known_pressure(lay, phi, s, lo, hi)[rows][:, None] if finger else jnp.zeros((len(rows), 0))
+    params = model_params(ctx.est, lay, phi, nuisance)
+    n, K = len(rows), cam.shape[1]
+    d = 2 * K + (1 if finger else 0)
+    P = lay.size
+    force_pred = np.zeros(n)
+    markers = np.zeros((n, K, 2))
+    ok = np.zeros(n, bool)
+    dout_dt = np.zeros((n, d, tg.shape[1]))
+    dout_dp = np.zeros((n, d, P + 2))
+    # tangent directions: each target component, the model parameters that move (the nuisance
+    # log E, log s and the tilt), and (finger) the pressure's time offset through the known value
+    dparams = jax.jacfwd(lambda v: model_params(ctx.est, lay, v[2:], v[:2]))(jnp.concatenate([nuisance, phi]))
+    moving = [j for j in range(P + 2) if jacobian and
+              any(float(jnp.max(jnp.abs(leaf[..., j]))) > 0 for leaf in jax.tree_util.tree_leaves(dparams))]
+    dk_all = (np.asarray(jax.jacfwd(lambda p: known_pressure(lay, p, s, lo, hi)[rows])(phi)) if finger and jacobian
+              else np.zeros((n, 0)))
+    known_dirs = [j for j in range(dk_all.shape[1]) if np.any(dk_all[:, j] != 0)]
+    m_t = tg.shape[1]
+    D = (m_t + len(moving) + len(known_dirs)) if jacobian else 0
+    groups = [(x, g) for x, g in _groups(ctx, s, rows) if len(g)]
+    size = max(len(g) for _, g in groups)
+    for x, g_true in groups:
+        # every contact point's frames padded to the largest group's count (repeating its
+        # first frame; the copies are dropped): one compilation serves them all
+        g = np.concatenate([g_true, np.repeat(g_true[:1], size - len(g_true))])
+        keep = slice(0, len(g_true))
+        rm, spec = ctx.red.problems[x]
+        res = bt.estimate_batch(rm, spec, params, tg[g], known[g], check=False)
+        ok[g_true] = (np.asarray(res.status) == Status.CONVERGED)[keep]
+        ng = len(g)
+        d_t = np.zeros((D, ng, m_t))
+        d_k = np.zeros((D, ng, known.shape[1]))
+        for j in range(m_t if jacobian else 0):
+            d_t[j, :, j] = 1.0
+        for i, j in enumerate(known_dirs):
+            d_k[m_t + len(moving) + i, :, 0] = dk_all[g, j]
+        sel = np.zeros((D, P + 2))
+        for i, j in enumerate(moving):
+            sel[m_t + i, j] = 1.0
+        d_p = jax.tree_util.tree_map(lambda leaf: jnp.tensordot(jnp.asarray(sel), jnp.moveaxis(leaf, -1, 0), 1),
+                                     dparams)
+        lam, mk, dl, dm = _outputs_jvp(rm, spec, params, tg[g], known[g], res, d_p, jnp.asarray(d_t),
+                                       jnp.asarray(d_k))
+        markers[g_true], force_pred[g_true] = np.asarray(mk)[keep], np.asarray(lam)[keep]
+        if not jacobian:
+            continue
+        col = np.asarray(dm).reshape(D, ng, -1)
+        col = (np.concatenate([col, np.asarray(dl)[:, :, None]], 2) if finger else col)[:, keep]   # (D, n_g, d)
+        dout_dt[g_true] = np.moveaxis(col[:m_t], 0, 2)
+        for i, j in enumerate(moving):
+            dout_dp[g_true, :, j] += col[m_t + i]
+        for i, j in enumerate(known_dirs):
+            dout_dp[g_true, :, 2 + j] += col[m_t + len(moving) + i]
+    meas_m = np.asarray(cam)
+    r_m = (markers - meas_m).reshape(n, -1) / idf.MARKER_SCALE
+    if finger:
+        F = measured_force(lay, phi, s)[rows]
+        r = np.concatenate([r_m, ((force_pred - np.asarray(F)) / idf.FORCE_SCALE)[:, None]], 1)
+    else:
+        r = r_m
+    if not jacobian:
+        return Evaluation(r, None, None, ok)
+    scale = np.full(d, 1 / idf.MARKER_SCALE)
+    if finger:
+        scale[-1] = 1 / idf.FORCE_SCALE
+    J = np.einsum("ndm,nmp->ndp", dout_dt, np.asarray(dtg)) + dout_dp[:, :, 2:]
+    dcam = np.asarray(jax.jacfwd(lambda p: camera_markers(lay, p, s)[rows])(phi)).reshape(n, 2 * K, P)
+    J[:, :2 * K] -= dcam
+    if finger:
+        J[:, -1] -= np.asarray(jax.jacfwd(lambda p: measured_force(lay, p, s)[rows])(phi))
+    J *= scale[None, :, None]
+    N = dout_dp[:, :, :2] * scale[None, :, None]
+    return Evaluation(r, J, N, ok)
+
+
+# ---------------------------------------------------------------- statistics
+
+
+def blocks(t, block_s: float = BLOCK_S) -> np.ndarray:
+    """Block index (n,) of frames at times t [s]: consecutive BLOCK_S windows."""
+    t = np.asarray(t)
+    return np.floor((t - t[0]) / block_s).astype(int)
+
+
+def _project_nuisance(J, N, mask):
+    """J (n, d, p) with the nuisance columns N (n, d, q) projected out over the masked frames
+    (the efficient score's sensitivities); a nuisance column that is zero is dropped."""
+    if N.shape[-1] == 0:
+        return J
+    Nm = N[mask].reshape(-1, N.shape[-1])
+    keep = np.linalg.norm(Nm, axis=0) > 1e-12 * max(1.0, np.linalg.norm(J[mask]))
+    if not keep.any():
+        return J
+    Nk = N[..., keep]
+    A = Nm[:, keep]
+    B = J[mask].reshape(-1, J.shape[-1])
+    coef = np.linalg.lstsq(A, B, rcond=None)[0]
+    return J - np.einsum("ndq,qp->ndp", Nk, coef)
+
+
+class Score(NamedTuple):
+    """The score test of one candidate: u (p,) the gradient of 1/2 sum |r|^2 at the current
+    model (nuisance projected out), V (p, p) its block variance, the statistic and its p-value
+    (block sign-flip randomisation), and the one-step estimate phi_hat with its block-sandwich
+    covariance."""
+
+    u: np.ndarray
+    V: np.ndarray
+    statistic: float
+    p_value: float
+    phi_hat: np.ndarray
+    cov: np.ndarray
+
+
+MAX_FLIPS = 4096  # sign-flip draws of the score's null distribution (all of them below 13 blocks)
+
+
+def _studentised(U, signs, one_sided: bool):
+    """The statistic of block contributions U (B, p) under sign flips signs (F, B): per parameter
+    the score over its block standard deviation; summed squares, or (one-sided, p = 1) the signed
+    value towards a positive parameter (u < 0 lowers the loss)."""
+    scale = np.sqrt(np.sum(U ** 2, axis=0))
+    scale = np.where(scale > 0, scale, 1.0)
+    z = (signs @ U) / scale
+    return -z[:, 0] if one_sided else np.sum(z ** 2, axis=1)
+
+
+def score_test(ev: Evaluation, cols, t, nonnegative: bool, mask, seed: int = 0) -> Score:
+    """Score test of the parameters `cols` (indices into phi) on an evaluation `ev` at the
+    current model, nuisance projected out. Frames at 30 Hz are correlated, so the reference
+    distribution comes from the BLOCK_S blocks of the frame times t (n_v,): under the null each
+    block's contribution to the score is symmetric about zero, and flipping the signs of whole
+    blocks gives the statistic's null distribution (exact for symmetric blocks, any p, any
+    number of blocks; all 2^B flips up to 12 blocks). p = 1 and nonnegative: one-sided."""
+    J = _project_nuisance(ev.J[..., cols], ev.N, mask)
+    r = np.where(mask[:, None], ev.r, 0.0)
+    J = np.where(mask[:, None, None], J, 0.0)
+    contrib = np.einsum("ndp,nd->np", J, r)             # per frame
+    b = blocks(t)
+    U = np.stack([contrib[b == k].sum(0) for k in np.unique(b)])   # (B, p)
+    u = U.sum(0)
+    V = U.T @ U
+    B = len(U)
+    if 2 ** B <= MAX_FLIPS:
+        signs = 1.0 - 2.0 * ((np.arange(2 ** B)[:, None] >> np.arange(B)[None, :]) & 1)
+    else:
+        signs = np.random.default_rng(seed).choice([-1.0, 1.0], size=(MAX_FLIPS, B))
+        signs[0] = 1.0
+    one_sided = nonnegative and len(cols) == 1
+    null = _studentised(U, signs, one_sided)
+    stat = float(_studentised(U, np.ones((1, B)), one_sided)[0])
+    pv = float(np.mean(null >= stat - 1e-12))
+    H = np.einsum("ndp,ndq->pq", J, J)
+    Hinv = np.linalg.pinv(H, rcond=1e-12)
+    return Score(u, V, stat, pv, -Hinv @ u, Hinv @ V @ Hinv)
+
+
+def weighted(ev: Evaluation, sw) -> Evaluation:
+    """The evaluation with each residual component scaled by sw (d,): the diagnosis weighs the
+    components by the inverse RMS of the base model's fit-split residual (a feasible GLS), so
+    that the well-observed markers near the base are not drowned by the tip's larger errors."""
+    f = lambda a, extra: None if a is None else a * sw.reshape((1, -1) + (1,) * extra)
+    return Evaluation(f(ev.r, 0), f(ev.J, 1), f(ev.N, 1), ev.ok)
+
+
+def mean_square(ev: Evaluation, mask) -> float:
+    """The gap: mean over the masked frames and residual components of r^2 [-]."""
+    return float(np.mean(ev.r[mask] ** 2))
+
+
+# ---------------------------------------------------------------- fitting and selection
+
+
+def fit(evaluate_fn, phi0, nuisance0, free_cols, nonneg_cols, name: str, mask, fit_nuisance: bool):
+    """Gauss-Newton (Levenberg-damped) on the parameters free_cols of phi, and the nuisance if
+    fit_nuisance, minimising 1/2 sum |r|^2 over the masked frames of session `name`;
+    nonneg_cols are clipped at 0. evaluate_fn(phi, nuisance, name) -> Evaluation (e.g.
+    `evaluate` bound to a context, weighted). Returns (phi, nuisance, last Evaluation)."""
+    phi, nu = np.array(phi0, float), np.array(nuisance0, float)
+    ev = evaluate_fn(phi, nu, name)
+    cost = 0.5 * np.sum(ev.r[mask & ev.ok] ** 2)
+    damp = 1e-3
+    for it in range(FIT_ITERS):
+        m = mask & ev.ok
+        A = ev.J[m][..., free_cols]
+        if fit_nuisance:
+            A = np.concatenate([A, ev.N[m]], -1)
+        A = A.reshape(-1, A.shape[-1])
+        g = A.T @ ev.r[m].reshape(-1)
+        H = A.T @ A
+        while True:  # trial points without their Jacobian: only an accepted one needs it
+            step = -np.linalg.solve(H + damp * np.diag(np.diag(H) + 1e-30), g)
+            trial, trial_nu = phi.copy(), nu.copy()
+            trial[free_cols] += step[:len(free_cols)]
+            trial[nonneg_cols] = np.maximum(trial[nonneg_cols], 0.0)
+            if fit_nuisance:
+                trial_nu += step[len(free_cols):]
+            ev_t = evaluate_fn(trial, trial_nu, name, jacobian=False)
+            c = 0.5 * np.sum(ev_t.r[mask & ev_t.ok] ** 2) if np.all(ev_t.ok[mask]) else np.inf
+            if c <= cost or damp > 1e6:
+                break
+            damp *= 10
+        if c > cost:
+            break
+        converged = cost - c < 1e-6 * cost
+        phi, nu, cost, damp = trial, trial_nu, c, max(damp / 10, 1e-6)
+        ev = evaluate_fn(phi, nu, name)
+        if converged:
+            break
+    return phi, nu, ev
+
+
+@dataclass
+class Finding:
+    """One candidate's outcome (see `diagnose`)."""
+
+    effect: str
+    verdict: str
+    p_value: float
+    statistic: float
+    gap_reduction_pct: float | None
+    params: dict
+    note: str = ""
+
+
+def _param_report(cand: Candidate, values, cov) -> dict:
+    se = np.sqrt(np.maximum(np.diag(cov), 0.0))
+    return {n: {"value": float(v), "ci95": [float(v - 1.96 * e), float(v + 1.96 * e)], "unit": u}
+            for n, v, e, u in zip(cand.params, values, se, cand.units)}
+
+
+def _inside_relevance(cand: Candidate, values, cov) -> bool:
+    se = np.sqrt(np.maximum(np.diag(cov), 0.0))
+    rel = np.asarray(cand.relevance)
+    return bool(np.all(np.maximum(np.abs(values - 1.96 * se), np.abs(values + 1.96 * se)) < rel))
+
+
+def diagnose(ctx: Context, fit_split: str = "val", held_out: str = "test", progress=None) -> dict:
+    """The diagnosis of a calibrated chain: screen every candidate on the fit split, fit and
+    score the passing ones on the held-out split, select forward (module docstring). Returns a
+    dict: ranking (list of {effect, verdict, gap_reduction_pct, params, p_value, statistic}),
+    selected (the present effects' fitted phi), gap_base / gap_final (held-out mean squared
+    residual [-]), frames, untested, and the phi/nuisance of the final model."""
+    say = progress or (lambda msg: None)
+    lay = ctx.lay
+    cols = {c.name: np.arange(lay.slices[c.name].start, lay.slices[c.name].stop) for c in lay.cands}
+    phi = np.zeros(lay.size)
+    nu = np.asarray(ctx.nuisance0, float)
+    fit_nuisance = ctx.rig == "finger"
+    say("evaluating the base model")
+    ev_fit = evaluate(ctx, phi, nu, fit_split)
+    mask_fit = ev_fit.ok.copy()
+    sw = 1.0 / np.sqrt(np.mean(ev_fit.r[mask_fit] ** 2, axis=0))
+    ev_of = lambda *a, **k: weighted(evaluate(ctx, *a, **k), sw)
+    ev_fit = weighted(ev_fit, sw)
+    ev_out = ev_of(phi, nu, held_out, jacobian=False)
+    mask_out = ev_out.ok.copy()
+    t_fit = np.asarray(ctx.sessions[fit_split].t)[ctx.sessions[fit_split].rows]
+    gap_base = gap = mean_square(ev_out, mask_out)
+    findings: dict[str, Finding] = {}
+    selected: list[str] = []
+    nonneg = np.concatenate([cols[c.name] for c in lay.cands if c.nonnegative] or [np.zeros(0, int)]).astype(int)
+    level = ALPHA / len(lay.cands)
+    tried: set[str] = set()  # passed a screen, then failed the held-out check: not fitted again
+    while len(selected) < MAX_EFFECTS:
+        remaining = [c for c in lay.cands if c.name not in selected and c.name not in tried]
+        screens = {}
+        for c in remaining:
+            sc = score_test(ev_fit, cols[c.name], t_fit, c.nonnegative, mask_fit)
+            screens[c.name] = sc
+            verdict = "absent" if _inside_relevance(c, sc.phi_hat, sc.cov) else "not_detectable"
+            findings[c.name] = Finding(c.name, verdict, sc.p_value, sc.statistic, None,
+                                       _param_report(c, sc.phi_hat, sc.cov), "screened, not fitted")
+        passing = sorted((screens[c.name].p_value, c.name) for c in remaining if screens[c.name].p_value < level)
+        say(f"screen: {len(passing)} of {len(remaining)} candidates pass at p < {level:.3g}")
+        added = False
+        for pv, name in passing:
+            c = next(c for c in lay.cands if c.name == name)
+            free = np.concatenate([cols[n] for n in selected + [name]])
+            say(f"fitting {name} (with {selected or 'nothing else'})")
+            phi_c, nu_c, ev_c = fit(ev_of, phi, nu, free, np.intersect1d(free, nonneg), fit_split, mask_fit,
+                                    fit_nuisance)
+            ev_o = ev_of(phi_c, nu_c, held_out, jacobian=False)
+            m = mask_out & ev_o.ok
+            g_new, g_cur = float(np.mean(ev_o.r[m] ** 2)), float(np.mean(ev_out.r[m] ** 2))
+            reduction = 1.0 - g_new / g_cur
+            sc_c = score_test(ev_c, cols[name], t_fit, False, mask_fit & ev_c.ok)
+            # the interval of the fitted value: the sandwich at the fit (its u is ~0 there)
+            params = _param_report(c, phi_c[cols[name]], sc_c.cov)
+            lost = int((~ev_o.ok & mask_out).sum())  # frames the extended model no longer estimates
+            if reduction >= MIN_REDUCTION and lost <= MAX_LOST * mask_out.sum():
+                findings[name] = Finding(name, "present", pv, screens[name].statistic, 100 * reduction, params,
+                                         f"held-out gap {g_cur:.4g} -> {g_new:.4g} ({lost} frames not estimated)")
+                selected.append(name)
+                phi, nu, ev_fit, ev_out, gap = phi_c, nu_c, ev_c, ev_o, g_new
+                added = True
+                break
+            tried.add(name)
+            verdict = "absent" if _inside_relevance(c, phi_c[cols[name]], sc_c.cov) else "not_detectable"
+            findings[name] = Finding(name, verdict, pv, screens[name].statistic, 100 * reduction, params,
+                                     f"passed the screen; held-out gap {g_cur:.4g} -> {g_new:.4g} (need "
+                                     f"{100 * MIN_REDUCTION:.0f} % less), {lost} frames not estimated")
+        if not added:
+            break
+        ev_fit = ev_of(phi, nu, fit_split)
+    order = {"present": 0, "not_detectable": 1, "absent": 2}
+    ranking = sorted(findings.values(), key=lambda f: (order[f.verdict],
+                                                       selected.index(f.effect) if f.effect in selected else 0,
+                                                       f.p_value))
+    return {"ranking": [dataclasses.asdict(f) for f in ranking], "selected": selected, "weights": sw,
+            "gap_base": gap_base, "gap_final": gap, "frames": {"fit": int(mask_fit.sum()), "held_out": int(mask_out.sum())},
+            "untested": list(UNTESTED), "screen_level": level, "phi": phi, "nuisance": nu}
+
+
+# ---------------------------------------------------------------- where
+
+
+def _deflection(s: Session, rows):
+    m = np.asarray(s.markers)[rows]
+    rest = np.median(m[:10], axis=0) if len(m) >= 10 else m[0]
+    return np.linalg.norm(m - rest, axis=-1).max(axis=1)
+
+
+def slices(ctx: Context, name: str, rig_force=None) -> dict:
+    """Named boolean frame masks of session `name`'s frames with a regressor input: phase
+    (loading / unloading by the sign of the deflection's rate), rate terciles, time thirds,
+    zero load, and (finger) pressure and force terciles."""
+    s = ctx.sessions[name]
+    rows = s.rows
+    t = np.asarray(s.t)[rows]
+    defl = _deflection(s, rows)
+    rate = np.gradient(defl, t)
+    out = {"phase": {"loading": rate > 0, "unloading": rate <= 0}}
+    q = np.quantile(np.abs(rate), [1 / 3, 2 / 3])
+    out["rate"] = {"slow": np.abs(rate) <= q[0], "medium": (np.abs(rate) > q[0]) & (np.abs(rate) <= q[1]),
+                   "fast": np.abs(rate) > q[1]}
+    edges = np.linspace(t[0], t[-1], 4)
+    out["time"] = {f"{a - t[0]:.0f}-{b - t[0]:.0f} s": (t >= a) & (t <= b) for a, b in zip(edges[:-1], edges[1:])}
+    if ctx.rig == "finger":
+        F = np.interp(t, np.asarray(s.force_t), np.asarray(s.force)) if s.force.size else np.zeros_like(t)
+        zero = F <= idf.CONTACT_N
+        p = np.interp(t, np.asarray(s.pressure_t), np.asarray(s.pressure)) if s.pressure.size else np.zeros_like(t)
+        qp = np.quantile(p, [1 / 3, 2 / 3])
+        out["pressure"] = {"low": p <= qp[0], "mid": (p > qp[0]) & (p <= qp[1]), "high": p > qp[1]}
+        qf = np.quantile(F[~zero], [1 / 3, 2 / 3]) if (~zero).sum() > 3 else [0.0, 0.0]
+        out["force"] = {"zero": zero, "low": ~zero & (F <= qf[0]), "mid": ~zero & (F > qf[0]) & (F <= qf[1]),
+                        "high": ~zero & (F > qf[1])}
+    else:
+        zero = defl <= 0.1 * defl.max()
+    out["load"] = {"zero load": zero, "loaded": ~zero}
+    return out
+
+
+def where(ctx: Context, ev: Evaluation, mask, name: str, ev_mech: Evaluation | None = None, seed: int = 0) -> dict:
+    """Shares of the held-out gap (sum of r^2 over the masked frames) per slice, with 90 %
+    block-bootstrap intervals: {"body": per marker, "<dimension>": {slice: {...}}, "path"}. Each
+    entry: share (of the total), frames (fraction of frames), excess (share / frames)."""
+    s = ctx.sessions[name]
+    t = np.asarray(s.t)[s.rows]
+    b = blocks(t)
+    ids = np.unique(b[mask])
+    rng = np.random.default_rng(seed)
+    draws = [np.concatenate([np.flatnonzero((b == k) & mask) for k in rng.choice(ids, len(ids))])
+             for _ in range(N_BOOT)]
+    e2 = ev.r ** 2
+    K = ctx.sessions[name].markers.shape[1]
+    per_marker = e2[:, :2 * K].reshape(len(e2), K, 2).sum(-1)     # (n, K)
+    total_frame = e2.sum(1)
+
+    def entry(num_fn, frac_fn):
+        full = np.flatnonzero(mask)
+        share = num_fn(full)
+        boot = np.array([num_fn(d) for d in draws])
+        frac = frac_fn(full)
+        return {"share": float(share), "ci90": [float(np.quantile(boot, 0.05)), float(np.quantile(boot, 0.95))],
+                "frames": float(frac), "excess": float(share / frac) if frac > 0 else None}
+
+    out = {"body": [entry(lambda i, k=k: per_marker[i, k].sum() / total_frame[i].sum(), lambda i: 1.0)
+                    for k in range(K)]}
+    if ctx.rig == "finger":
+        out["force_share"] = entry(lambda i: e2[i, -1].sum() / total_frame[i].sum(), lambda i: 1.0)
+    for dim, groups in slices(ctx, name).items():
+        out[dim] = {g: entry(lambda i, m=m: total_frame[i][m[i]].sum() / total_frame[i].sum(), lambda i, m=m: m[i].mean())
+                    for g, m in groups.items()}
+    if ev_mech is not None:
+        both = mask & ev_mech.ok
+        mech = float(np.mean(ev_mech.r[both] ** 2) / np.mean(ev.r[both] ** 2))
+        out["path"] = {"mechanics_over_total": mech, "sensor_path": float(max(0.0, 1.0 - mech))}
+    return out

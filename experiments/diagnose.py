@@ -1,0 +1,230 @@
+"""Sim-to-real gap diagnosis of one dataset: where the calibrated model disagrees with the
+recordings, which candidate effect explains it, and how far the held-out gap shrinks.
+
+    python -m experiments.diagnose --dataset datasets/strip_sensor_hysteresis --out results/diagnosis
+
+Reads only what the dataset loader gives (never a truth file), so it runs on a recording of a real
+rig. It calibrates the dataset itself (the staged calibration of calibration.identify: regressor on
+the training session; finger E from the sweeps and the scale on the validation forces) or takes
+the calibration a previous run saved (`--calibration DIR/calibration.npz`), trains the reduced
+chain (cached per rig under --cache: it serves every E and scale), and runs
+calibration.diagnosis with the validation session as the fit split and the test session held
+out. Writes (atomically) DIR/diagnosis.json, DIR/report.md, DIR/calibration.npz and plots
+DIR/diagnosis_*.png.
+"""
+from __future__ import annotations
+
+import argparse
+import io
+import json
+import pickle
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+
+
+def _tree_to_npz(tree) -> bytes:
+    leaves, _ = jax.tree_util.tree_flatten(tree)
+    buf = io.BytesIO()
+    np.savez(buf, **{f"leaf{i}": np.asarray(x) for i, x in enumerate(leaves)})
+    return buf.getvalue()
+
+
+def _tree_from_npz(path: Path, template):
+    _, treedef = jax.tree_util.tree_flatten(template)
+    with np.load(path) as z:
+        leaves = [z[f"leaf{i}"] for i in range(len(z.files))]
+    if len(leaves) != treedef.num_leaves:
+        raise ValueError(f"{path}: {len(leaves)} arrays, the calibration has {treedef.num_leaves}")
+    out = jax.tree_util.tree_unflatten(treedef, [jax.numpy.asarray(x) for x in leaves])
+    for a, b in zip(jax.tree_util.tree_leaves(out), jax.tree_util.tree_leaves(template)):
+        if a.shape != b.shape:
+            raise ValueError(f"{path}: an array of shape {a.shape} where the calibration has {b.shape}")
+    return out
+
+
+def calibrate(est, data, key, out: Path, calibration: Path | None):
+    """(regressor params, ModelParams, info): from `calibration` (a saved calibration.npz) or the
+    staged calibration of the dataset, saved to out/calibration.npz."""
+    from calibration import chain as ch
+    from calibration import identify as idf
+    from calibration import regressors as rg
+    from fem_jax.files import atomic_write
+
+    init = rg.init_strip_cnn if data.rig == "strip" else rg.init_finger_mlp
+    x, y = idf.training_set(data)
+    template = {"regressor": init(key, n_seg=x.shape[-1], n_out=y.shape[1]), "model": ch.model_params(1.0, 1.0)}
+    if calibration is not None:
+        theta = _tree_from_npz(calibration, template)
+        return theta["regressor"], theta["model"], {"calibration": str(calibration)}
+    reg, mp, info = idf.staged_calibration(est, data, key)
+    atomic_write(out / "calibration.npz", _tree_to_npz({"regressor": reg, "model": mp}))
+    return reg, mp, info
+
+
+def reduced_chain(est, mp, cache: Path):
+    """The rig's reduced chain, trained once per rig and mesh and cached (pickle of arrays)."""
+    from calibration import chain as ch
+
+    path = cache / f"reduced_{est.rig}_{est.model.nodes.shape[0]}.pkl"
+    if path.exists():
+        with open(path, "rb") as fh:
+            return pickle.load(fh)
+    red = ch.reduced_chain(est, mp, progress=True)
+    from fem_jax.files import atomic_write
+    atomic_write(path, pickle.dumps(red))
+    return red
+
+
+def plots(out: Path, ctx, base, final, where_base, where_final, result):
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from calibration import diagnosis as dg
+
+    s = ctx.sessions["test"]
+    t = np.asarray(s.t)[s.rows]
+    K = s.markers.shape[1]
+    mask = base.ok & final.ok
+    fig, axes = plt.subplots(2, 2, figsize=(12, 8))
+    ax = axes[0, 0]
+    for ev, label in ((base, "base"), (final, "with " + (", ".join(result["selected"]) or "no effect"))):
+        rms = np.sqrt(np.mean(ev.r[mask][:, :2 * K].reshape(-1, K, 2) ** 2, axis=(0, 2)))
+        ax.plot(np.arange(1, K + 1), rms, "o-", label=label)
+    ax.set_xlabel("marker (from the base)")
+    ax.set_ylabel("weighted residual RMS [-]")
+    ax.set_title("held-out residual along the body")
+    ax.legend(fontsize=8)
+    ax = axes[0, 1]
+    defl = dg._deflection(s, s.rows)
+    rate = np.gradient(defl, t)
+    tip = base.r[:, 2 * K - 1]
+    ax.scatter(1e3 * defl[mask & (rate > 0)], tip[mask & (rate > 0)], s=4, label="loading")
+    ax.scatter(1e3 * defl[mask & (rate <= 0)], tip[mask & (rate <= 0)], s=4, label="unloading")
+    ax.set_xlabel("deflection [mm]")
+    ax.set_ylabel("tip z residual (base, weighted)")
+    ax.set_title("loading vs unloading")
+    ax.legend(fontsize=8)
+    ax = axes[1, 0]
+    e = np.sqrt(np.mean(base.r ** 2, axis=1))
+    ax.plot(t[mask], e[mask], ".", ms=3, label="vs time")
+    ax2 = ax.twiny()
+    ax2.plot(1e3 * np.abs(rate[mask]), e[mask], "r.", ms=2, alpha=0.4)
+    ax.set_xlabel("time [s]")
+    ax2.set_xlabel("|deflection rate| [mm/s] (red)")
+    ax.set_ylabel("frame residual RMS (base)")
+    ax = axes[1, 1]
+    rk = result["ranking"]
+    y = np.arange(len(rk))
+    ax.barh(y, [-np.log10(max(f["p_value"], 1e-4)) for f in rk],
+            color=["C2" if f["verdict"] == "present" else "C7" if f["verdict"] == "absent" else "C1" for f in rk])
+    ax.axvline(-np.log10(result["screen_level"]), color="k", ls="--", lw=1)
+    ax.set_yticks(y, [f"{f['effect']} ({f['verdict']})" for f in rk], fontsize=8)
+    ax.invert_yaxis()
+    ax.set_xlabel("-log10 p (score test); dashed: the screen's level")
+    ax.set_title("ranking")
+    fig.tight_layout()
+    fig.savefig(out / "diagnosis.png", dpi=110)
+    plt.close(fig)
+
+
+def report_md(result, where_base, meta) -> str:
+    lines = [f"# Diagnosis of {meta['dataset']}", "",
+             f"rig {meta['rig']}; fit split `val` ({result['frames']['fit']} frames), held out `test` "
+             f"({result['frames']['held_out']} frames); wall {meta['wall_s']:.0f} s.", "",
+             f"Held-out gap (weighted mean square): {result['gap_base']:.4g} -> {result['gap_final']:.4g} "
+             f"({100 * (1 - result['gap_final'] / result['gap_base']):.1f} % less) with "
+             f"{', '.join(result['selected']) or 'no effect named'}; mean marker error "
+             f"{meta['marker_err_mm_base']:.3f} -> {meta['marker_err_mm_final']:.3f} mm.", "",
+             "| effect | verdict | p (score test) | held-out gap reduction | parameters (95 % interval) |",
+             "|---|---|---|---|---|"]
+    for f in result["ranking"]:
+        params = "; ".join(f"{k} {v['value']:.4g} [{v['ci95'][0]:.3g}, {v['ci95'][1]:.3g}] {v['unit']}"
+                           for k, v in list(f["params"].items())[:4])
+        if len(f["params"]) > 4:
+            params += f"; ... ({len(f['params'])} parameters)"
+        red = "" if f["gap_reduction_pct"] is None else f"{f['gap_reduction_pct']:.1f} %"
+        lines.append(f"| {f['effect']} | {f['verdict']} | {f['p_value']:.3g} | {red} | {params} |")
+    lines += ["", f"Not modelled yet (never reported absent): {', '.join(result['untested'])}.", "",
+              "## Where (held-out, base model): share of the gap [90 % block-bootstrap interval] / share of frames", ""]
+    for dim, groups in where_base.items():
+        if dim in ("body", "path", "force_share"):
+            continue
+        cells = ", ".join(f"{g} {v['share']:.2f} [{v['ci90'][0]:.2f}, {v['ci90'][1]:.2f}] / {v['frames']:.2f}"
+                          for g, v in groups.items())
+        lines.append(f"- {dim}: {cells}")
+    body = ", ".join(f"{v['share']:.2f}" for v in where_base["body"])
+    lines.append(f"- along the body (markers base -> tip): {body}")
+    if "path" in where_base:
+        lines.append(f"- mechanics alone (camera shape as target) / whole chain: {where_base['path']['mechanics_over_total']:.2f}")
+    return "\n".join(lines) + "\n"
+
+
+def run(dataset: Path, out: Path, seed: int = 0, calibration: Path | None = None, cache: Path | None = None,
+        progress: bool = True) -> dict:
+    """Diagnose one dataset; returns the diagnosis.json dict (also written to out)."""
+    from calibration import chain as ch
+    from calibration import diagnosis as dg
+    from calibration import identify as idf
+    from fem_jax.files import atomic_write, write_json
+
+    t0 = time.time()
+    say = (lambda m: print(f"[diagnose {time.time() - t0:6.1f} s] {m}", flush=True)) if progress else (lambda m: None)
+    out.mkdir(parents=True, exist_ok=True)
+    cache = cache or out
+    data = idf.prepare(dataset)
+    est = ch.make_estimator(data.rig)
+    say(f"{dataset}: {data.rig}, sessions {sorted(data.frames)}; calibrating")
+    reg, mp, info = calibrate(est, data, jax.random.PRNGKey(seed), out, calibration)
+    say("reduced chain")
+    red = reduced_chain(est, mp, cache)
+    ctx = dg.make_context(est, red, reg, mp, data)
+    result = dg.diagnose(ctx, progress=say)
+    sw = result["weights"]
+    say("where: slices of the held-out gap")
+    base = dg.weighted(dg.evaluate(ctx, np.zeros(ctx.lay.size), ctx.nuisance0, "test", jacobian=False), sw)
+    final = dg.weighted(dg.evaluate(ctx, result["phi"], result["nuisance"], "test", jacobian=False), sw)
+    mech = dg.weighted(dg.evaluate(ctx, np.zeros(ctx.lay.size), ctx.nuisance0, "test", jacobian=False,
+                                   use_camera_targets=True), sw)
+    mask = base.ok & final.ok
+    where_base = dg.where(ctx, base, mask, "test", mech)
+    where_final = dg.where(ctx, final, mask, "test")
+    K = ctx.sessions["test"].markers.shape[1]
+    unweighted = lambda ev: float(np.mean(np.linalg.norm((ev.r[mask][:, :2 * K] / sw[:2 * K]).reshape(-1, K, 2), axis=-1)))
+    meta = {"dataset": str(dataset), "rig": data.rig, "seed": seed, "calibration": {**info, "E": float(np.exp(mp.log_E)),
+                                                                                    "scale": float(np.exp(mp.log_scale))},
+            "marker_err_mm_base": unweighted(base), "marker_err_mm_final": unweighted(final),
+            "wall_s": time.time() - t0}
+    doc = {"ranking": [{k: f[k] for k in ("effect", "verdict", "gap_reduction_pct", "params", "p_value", "statistic",
+                                          "note")} for f in result["ranking"]],
+           "where": {"base": where_base, "with_named_effects": where_final},
+           "selected": result["selected"], "gap_base": result["gap_base"], "gap_final": result["gap_final"],
+           "frames": result["frames"], "untested": result["untested"], "screen_level": result["screen_level"],
+           "thresholds": {"alpha": dg.ALPHA, "min_reduction": dg.MIN_REDUCTION, "block_s": dg.BLOCK_S},
+           "weights": np.asarray(sw).tolist(), **meta}
+    write_json(out / "diagnosis.json", doc)
+    atomic_write(out / "report.md", report_md(result, where_base, meta))
+    plots(out, ctx, base, final, where_base, where_final, result)
+    say(f"wrote {out}/diagnosis.json, report.md, diagnosis.png")
+    return doc
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--dataset", type=Path, required=True)
+    ap.add_argument("--out", type=Path, required=True)
+    ap.add_argument("--seed", type=int, default=0, help="PRNG seed of the regressor's training")
+    ap.add_argument("--calibration", type=Path, default=None, help="a calibration.npz a previous run wrote")
+    ap.add_argument("--cache", type=Path, default=None, help="folder of the cached reduced chain (default: --out)")
+    args = ap.parse_args(argv)
+    jax.config.update("jax_enable_x64", True)
+    doc = run(args.dataset, args.out, args.seed, args.calibration, args.cache)
+    print(json.dumps({"selected": doc["selected"], "ranking": [(f["effect"], f["verdict"]) for f in doc["ranking"]],
+                      "gap_base": doc["gap_base"], "gap_final": doc["gap_final"], "wall_s": doc["wall_s"]}))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,146 @@
+"""The gap diagnosis (calibration/diagnosis.py): extensions at zero are the base chain, the score's
+gradient is the loss' gradient (central differences, float64), a blind strip case, no truth file."""
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from calibration import chain as ch
+from calibration import diagnosis as dg
+from calibration import identify as idf
+from conftest import file_access
+from fem_jax import devices as dv
+
+DATA = Path(__file__).resolve().parents[1] / "datasets"
+
+
+@pytest.fixture(scope="module")
+def strip_ctx():
+    """The staged strip calibration of the marker-offset recording with its reduced chain."""
+    data = idf.prepare(DATA / "strip_marker_offsets")
+    est = ch.make_estimator("strip")
+    reg, mp, _ = idf.staged_calibration(est, data, jax.random.PRNGKey(0))
+    red = ch.reduced_chain(est, mp)
+    return data, est, red, reg, mp, dg.make_context(est, red, reg, mp, data)
+
+
+def test_every_extension_at_zero_is_the_base_chain(strip_ctx):
+    data, est, red, reg, mp, ctx = strip_ctx
+    s = ctx.sessions["val"]
+    phi0 = jnp.zeros(ctx.lay.size)
+    # readings and targets are the calibration's own
+    R = np.asarray(dg.readings(ctx.lay, phi0, s, ctx.spread))
+    np.testing.assert_allclose(R, data.frames["val"].resistance, rtol=1e-12)
+    np.testing.assert_allclose(np.asarray(dg.targets(ctx, phi0, "val")), idf.regressor_targets(reg, data, "val"),
+                               rtol=0, atol=1e-10)
+    # the chain with every candidate in the layout at zero equals the chain without candidates
+    bare = dg.make_context(est, red, reg, mp, data, cands=())
+    ev_all = dg.evaluate(ctx, phi0, ctx.nuisance0, "val", jacobian=False)
+    ev_bare = dg.evaluate(bare, jnp.zeros(0), bare.nuisance0, "val", jacobian=False)
+    assert ev_all.ok.sum() > 0.95 * len(ev_all.ok)
+    np.testing.assert_array_equal(ev_all.ok, ev_bare.ok)
+    np.testing.assert_allclose(ev_all.r, ev_bare.r, rtol=0, atol=1e-9)
+    # and the chain's markers are those of the batched reduced estimator on the same targets
+    _, markers, status = ch.estimate_frames_reduced(est, red, mp, idf.regressor_targets(reg, data, "val"), None, None)
+    ok = status == 0
+    np.testing.assert_allclose(ev_all.r[ok], ((markers - data.frames["val"].markers[s.rows]).reshape(len(ok), -1)
+                                              / idf.MARKER_SCALE)[ok], atol=1e-9)
+    # one candidate switched on moves the residual (the test above is not vacuous)
+    phi = phi0.at[ctx.lay.slices["marker_offsets"].start].set(1e-4)
+    assert np.abs(dg.evaluate(ctx, phi, ctx.nuisance0, "val", jacobian=False).r - ev_all.r).max() > 0.05
+
+
+def test_score_gradient_matches_central_differences(strip_ctx):
+    """u = sum J^T r is the gradient of 1/2 sum |r|^2 in every kind of parameter: through the
+    sensor model, the regressor's refitted output layer, the reduced estimator's implicit
+    derivative, the gravity load and the camera's offsets."""
+    *_, ctx = strip_ctx
+    sl = ctx.lay.slices
+    phi = np.zeros(ctx.lay.size)
+    point = {"sensor_hysteresis": [0.02], "sensor_drift": [0.01, 0.002], "sensor_coupling": [0.01],
+             "time_offset": [0.004], "gravity": [2.0]}
+    for name, v in point.items():
+        phi[sl[name]] = v
+    phi[sl["marker_offsets"]] = 2e-5 * np.cos(np.arange(sl["marker_offsets"].stop - sl["marker_offsets"].start))
+    ev = dg.evaluate(ctx, phi, ctx.nuisance0, "val")
+    ok = ev.ok
+    u = np.einsum("ndp,nd->p", ev.J[ok], ev.r[ok])
+    loss = lambda p: 0.5 * np.sum(dg.evaluate(ctx, p, ctx.nuisance0, "val", jacobian=False).r[ok] ** 2)
+    cols = [sl["sensor_hysteresis"].start, sl["sensor_drift"].start, sl["sensor_drift"].start + 1,
+            sl["sensor_coupling"].start, sl["time_offset"].start, sl["marker_offsets"].start + 3, sl["gravity"].start]
+    for j in cols:
+        h = 1e-4 * max(abs(phi[j]), 1e-3)
+        e = np.zeros_like(phi)
+        e[j] = h
+        fd = (loss(phi + e) - loss(phi - e)) / (2 * h)
+        assert abs(u[j] - fd) <= 1e-5 * max(abs(fd), 1e-3 * np.abs(u).max()), (j, u[j], fd)
+
+
+def test_blind_strip_marker_offsets_named_and_never_reads_truth(strip_ctx, tmp_path):
+    """The diagnosis, run as a user runs it on a dataset (experiments.diagnose), names the
+    marker offsets present first on the recording that has them, with their magnitude, and opens
+    no truth file."""
+    from experiments import diagnose
+
+    with file_access() as events:
+        doc = diagnose.run(DATA / "strip_marker_offsets", tmp_path / "out", progress=False)
+    assert not [e for e in events if "truth.json" in e[1]]
+    assert any(p.endswith("sensor.npz") for _, p in events)
+    first = doc["ranking"][0]
+    assert (first["effect"], first["verdict"]) == ("marker_offsets", "present")
+    assert first["gap_reduction_pct"] >= 100 * dg.MIN_REDUCTION
+    # the fitted offsets are the realistic few tenths of a mm, not an artefact of mm-sized fits
+    values = np.array([v["value"] for v in first["params"].values()])
+    assert 0.05e-3 < np.sqrt(np.mean(values ** 2)) < 1e-3
+    assert (tmp_path / "out" / "report.md").exists() and (tmp_path / "out" / "diagnosis.png").exists()
+
+
+def test_blind_strip_no_effect_names_nothing(tmp_path):
+    from experiments import diagnose
+
+    doc = diagnose.run(DATA / "strip_none", tmp_path / "out", progress=False)
+    assert [f["effect"] for f in doc["ranking"] if f["verdict"] == "present"] == []
+    assert doc["gap_final"] == doc["gap_base"]
+
+
+def test_score_test_sign_flip_null_is_calibrated():
+    """On residuals that are pure block noise the screen's p-values are uniform (a 5 % test
+    rejects ~5 %), and a real signal in the residual is found."""
+    rng = np.random.default_rng(0)
+    n, d = 600, 4
+    t = np.arange(n) / 30.0
+    rejections, found = 0, 0
+    for k in range(200):
+        block_noise = np.repeat(rng.normal(size=(n // 60 + 1, d)), 60, axis=0)[:n]
+        J = rng.normal(size=(n, d, 1))
+        r = block_noise * J[..., 0] + 0.1 * rng.normal(size=(n, d))  # score contributions symmetric per block
+        ev = dg.Evaluation(r, J, np.zeros((n, d, 0)), np.ones(n, bool))
+        rejections += dg.score_test(ev, [0], t, False, np.ones(n, bool)).p_value < 0.05
+        ev_sig = dg.Evaluation(r - 1.0 * J[..., 0], J, np.zeros((n, d, 0)), np.ones(n, bool))
+        found += dg.score_test(ev_sig, [0], t, True, np.ones(n, bool)).p_value < 0.05
+    assert 0.01 <= rejections / 200 <= 0.10
+    assert found / 200 > 0.95
+
+
+def test_nuisance_absorbs_what_it_explains():
+    """An effect whose signature is the nuisance's (here a copy of the log E column) scores
+    nothing once the nuisance is projected out."""
+    rng = np.random.default_rng(1)
+    n, d = 300, 3
+    N = rng.normal(size=(n, d, 2))
+    J = N[..., :1] * 2.0
+    r = 0.3 * N[..., 0] + 0.01 * rng.normal(size=(n, d))
+    ev = dg.Evaluation(r, J, N, np.ones(n, bool))
+    sc = dg.score_test(ev, [0], np.arange(n) / 30.0, False, np.ones(n, bool))
+    assert sc.p_value > 0.05
+    assert abs(sc.u[0]) < 1e-8 * np.abs(np.einsum("ndp,nd->p", J, r)).max()
+
+
+def test_finger_candidates_cover_its_streams():
+    cands = {c.name: c for c in dg.candidates("finger", 11)}
+    assert cands["time_offset"].params == ("sensor_s", "pressure_s", "force_s")
+    assert "ft_bias_drift" in cands and "ft_bias_drift" not in {c.name for c in dg.candidates("strip", 11)}
+    assert not set(cands) & set(dg.UNTESTED)
+    assert dv.FingerGeometry().pad_positions  # the finger's contact points exist for its chain
