@@ -83,21 +83,36 @@ GRAVITY = 9.81  # [m/s^2]
 FIT_ITERS = 5  # Gauss-Newton iterations of a candidate's fit
 N_BOOT = 200  # bootstrap resamples of the shares
 MAX_EFFECTS = 4  # forward selection stops after this many present effects
-MAX_LOST = 0.01  # a present effect may leave at most 1 % of the held-out frames unestimated
+# a present effect may leave at most 5 % of the held-out frames unestimated (compared on the
+# frames both models estimate): frames at the edge of the reduced model's training box move in
+# and out of it with the targets (the base already loses ~1 % of the strip's test frames)
+MAX_LOST = 0.05
+# where each effect acts (the "where" dimension its residual should stand out in), fixed before
+# any validation run: the location check of experiments.validate_diagnosis
+EXPECTED_DIMENSION = {
+    "sensor_hysteresis": "phase", "sensor_drift": "time", "sensor_coupling": "body", "time_offset": "rate",
+    "marker_offsets": "load", "gravity": "load", "ft_bias_drift": "force", "clamp_compliance": "body",
+    "viscoelastic": "rate", "material_stiffening": "load", "contact_location": "body", "wall_thickness": "pressure",
+}
 UNTESTED = ("viscoelastic", "material_stiffening", "clamp_compliance", "contact_location", "wall_thickness",
             "discretisation")
 
 
 class Candidate(NamedTuple):
     """A model extension: its parameter names, units, RELEVANCE (per parameter: a magnitude
-    below which the effect does not matter, the 'absent' bound) and whether all its parameters
-    are >= 0 (one-sided test, fit clipped at 0)."""
+    below which the effect does not matter, the 'absent' bound), whether all its parameters
+    are >= 0 (one-sided test, fit clipped at 0), and present_at_rest: an effect told from the
+    model's own form error by acting in the undeformed state too (a model-form error vanishes
+    at rest): its screen also projects out, per residual component, a term proportional to
+    the body's deflection, so that constants fitted to a load-dependent model error are not
+    credited to it."""
 
     name: str
     params: tuple
     units: tuple
     relevance: tuple
     nonnegative: bool = False
+    present_at_rest: bool = False
 
 
 def candidates(rig: str, n_markers: int) -> tuple[Candidate, ...]:
@@ -112,7 +127,7 @@ def candidates(rig: str, n_markers: int) -> tuple[Candidate, ...]:
         Candidate("sensor_coupling", ("c",), ("-",), (0.01,), True),
         Candidate("time_offset", tuple(f"{s}_s" for s in streams), ("s",) * len(streams), (0.01,) * len(streams)),
         Candidate("marker_offsets", tuple(f"m{k}_{a}" for k in range(n_markers) for a in "xz"),
-                  ("m",) * 2 * n_markers, (1e-4,) * 2 * n_markers),
+                  ("m",) * 2 * n_markers, (1e-4,) * 2 * n_markers, present_at_rest=True),
         Candidate("gravity", ("tilt_deg",), ("deg",), (1.0,)),
     ]
     if rig == "finger":
@@ -165,13 +180,20 @@ class Session(NamedTuple):
     pad_x: np.ndarray
 
 
-def session(data: idf.RigData, name: str) -> Session:
+# frames used per session: every frame (30 Hz) on the strip, every third (10 Hz) on the finger,
+# whose reduced Newton step costs ~15x the strip's; neighbouring frames at 30 Hz carry nearly
+# the same shape, and the blocks of BLOCK_S keep the statistics honest either way
+FRAME_STRIDE = {"strip": 1, "finger": 3}
+
+
+def session(data: idf.RigData, name: str, stride: int = 1) -> Session:
+    """Session `name` of prepared data, its frames with a regressor input taken every stride-th."""
     rec, f = data.recordings[name], data.frames[name]
     st = rec.streams
     a = lambda v: jnp.asarray(np.asarray(v, float))
     empty = jnp.zeros(0)
     pad_x = np.array(f.pads)[f.pad] if f.pads else np.zeros(len(f.t))
-    return Session(a(f.t), np.asarray(data.valid[name]), a(st["sensor"]["t"]), a(rec.resistance_ohm), a(f.markers),
+    return Session(a(f.t), np.asarray(data.valid[name])[::stride], a(st["sensor"]["t"]), a(rec.resistance_ohm), a(f.markers),
                    a(st["pressure"]["t"]) if "pressure" in st else empty,
                    a(st["pressure"]["pressure_pa"]) if "pressure" in st else empty,
                    a(st["force"]["t"]) if "force" in st else empty,
@@ -297,6 +319,7 @@ def _profile_solution(ctx_reg, rig, lay: Layout, phi, train: Session, spread) ->
     session under phi, in normalised target units (last row: the bias)."""
     R = readings(lay, phi, train, spread)
     H = rg.features(ctx_reg, regressor_input(rig, R))
+    H = H[train.rows - (train.t.shape[0] - H.shape[0])]
     Y = nominal_shape_vector(rig, camera_markers(lay, phi, train))[train.rows]
     norm = ctx_reg.norm
     Yn = (Y - norm.y_mean) / norm.y_std
@@ -313,6 +336,7 @@ def _targets(reg, rig, lay: Layout, phi, train: Session, s: Session, spread, M0)
     last = rg.output_layer(reg)
     dM = _profile_solution(reg, rig, lay, phi, train, spread) - M0
     H = rg.features(reg, regressor_input(rig, readings(lay, phi, s, spread)))
+    H = H[s.rows - (s.t.shape[0] - H.shape[0])]  # a window ends at its frame: the strip's first 4 have none
     out = H @ (last.w + dM[:-1]) + last.b + dM[-1]
     return reg.norm.y_mean + reg.norm.y_std * out
 
@@ -329,7 +353,8 @@ def targets(ctx: Context, phi, name: str, jacobian: bool = False):
 def make_context(est, red, reg, mp: ch.ModelParams, data: idf.RigData, cands=None) -> Context:
     cands = candidates(data.rig, data.frames["train"].markers.shape[1]) if cands is None else cands
     lay = layout(cands)
-    sessions = {s: session(data, s) for s in data.frames}
+    # the training session keeps every frame: it is the regressor's profile, not a residual
+    sessions = {s: session(data, s, 1 if s == "train" else FRAME_STRIDE.get(data.rig, 1)) for s in data.frames}
     spread = jnp.asarray(np.log(data.frames["train"].resistance).std(axis=0))
     phi0 = jnp.zeros(lay.size)
     M0 = _profile_solution(reg, data.rig, lay, phi0, sessions["train"], spread)
@@ -512,14 +537,16 @@ def _studentised(U, signs, one_sided: bool):
     return -z[:, 0] if one_sided else np.sum(z ** 2, axis=1)
 
 
-def score_test(ev: Evaluation, cols, t, nonnegative: bool, mask, seed: int = 0) -> Score:
+def score_test(ev: Evaluation, cols, t, nonnegative: bool, mask, seed: int = 0, extra_nuisance=None) -> Score:
     """Score test of the parameters `cols` (indices into phi) on an evaluation `ev` at the
     current model, nuisance projected out. Frames at 30 Hz are correlated, so the reference
     distribution comes from the BLOCK_S blocks of the frame times t (n_v,): under the null each
     block's contribution to the score is symmetric about zero, and flipping the signs of whole
     blocks gives the statistic's null distribution (exact for symmetric blocks, any p, any
-    number of blocks; all 2^B flips up to 12 blocks). p = 1 and nonnegative: one-sided."""
-    J = _project_nuisance(ev.J[..., cols], ev.N, mask)
+    number of blocks; all 2^B flips up to 12 blocks). p = 1 and nonnegative: one-sided.
+    extra_nuisance (n_v, d, q): further nuisance columns for this test."""
+    N = ev.N if extra_nuisance is None else np.concatenate([ev.N, extra_nuisance], -1)
+    J = _project_nuisance(ev.J[..., cols], N, mask)
     r = np.where(mask[:, None], ev.r, 0.0)
     J = np.where(mask[:, None, None], J, 0.0)
     contrib = np.einsum("ndp,nd->np", J, r)             # per frame
@@ -622,6 +649,35 @@ def _inside_relevance(cand: Candidate, values, cov) -> bool:
     return bool(np.all(np.maximum(np.abs(values - 1.96 * se), np.abs(values + 1.96 * se)) < rel))
 
 
+def _columns(lay: Layout):
+    """({candidate: its columns of phi}, the columns of non-negative parameters)."""
+    cols = {c.name: np.arange(lay.slices[c.name].start, lay.slices[c.name].stop) for c in lay.cands}
+    nonneg = np.concatenate([cols[c.name] for c in lay.cands if c.nonnegative] or [np.zeros(0, int)]).astype(int)
+    return cols, nonneg
+
+
+def _base(ctx: Context, fit_split: str, held_out: str):
+    """The base model's (phi, nuisance, weights sw, weighted evaluate_fn, fit-split evaluation
+    with Jacobians, held-out evaluation); sw from the base fit-split residual (`weighted`)."""
+    phi, nu = np.zeros(ctx.lay.size), np.asarray(ctx.nuisance0, float)
+    ev_fit = evaluate(ctx, phi, nu, fit_split)
+    sw = 1.0 / np.sqrt(np.mean(ev_fit.r[ev_fit.ok] ** 2, axis=0))
+    ev_of = lambda *a, **k: weighted(evaluate(ctx, *a, **k), sw)
+    return phi, nu, sw, ev_of, weighted(ev_fit, sw), ev_of(phi, nu, held_out, jacobian=False)
+
+
+def reduction_with(ctx: Context, names, fit_split: str = "val", held_out: str = "test") -> tuple[float, np.ndarray]:
+    """(held-out reduction of the weighted gap [-], fitted phi) when the effects `names` are
+    fitted together from the base model -- the validation's "what the true effect would give"."""
+    cols, nonneg = _columns(ctx.lay)
+    phi, nu, _, ev_of, ev_fit, ev_out = _base(ctx, fit_split, held_out)
+    free = np.concatenate([cols[n] for n in names])
+    phi, nu, _ = fit(ev_of, phi, nu, free, np.intersect1d(free, nonneg), fit_split, ev_fit.ok, ctx.rig == "finger")
+    ev_o = ev_of(phi, nu, held_out, jacobian=False)
+    m = ev_out.ok & ev_o.ok
+    return float(1.0 - np.mean(ev_o.r[m] ** 2) / np.mean(ev_out.r[m] ** 2)), phi
+
+
 def diagnose(ctx: Context, fit_split: str = "val", held_out: str = "test", progress=None) -> dict:
     """The diagnosis of a calibrated chain: screen every candidate on the fit split, fit and
     score the passing ones on the held-out split, select forward (module docstring). Returns a
@@ -630,30 +686,26 @@ def diagnose(ctx: Context, fit_split: str = "val", held_out: str = "test", progr
     residual [-]), frames, untested, and the phi/nuisance of the final model."""
     say = progress or (lambda msg: None)
     lay = ctx.lay
-    cols = {c.name: np.arange(lay.slices[c.name].start, lay.slices[c.name].stop) for c in lay.cands}
-    phi = np.zeros(lay.size)
-    nu = np.asarray(ctx.nuisance0, float)
+    cols, nonneg = _columns(lay)
     fit_nuisance = ctx.rig == "finger"
     say("evaluating the base model")
-    ev_fit = evaluate(ctx, phi, nu, fit_split)
-    mask_fit = ev_fit.ok.copy()
-    sw = 1.0 / np.sqrt(np.mean(ev_fit.r[mask_fit] ** 2, axis=0))
-    ev_of = lambda *a, **k: weighted(evaluate(ctx, *a, **k), sw)
-    ev_fit = weighted(ev_fit, sw)
-    ev_out = ev_of(phi, nu, held_out, jacobian=False)
-    mask_out = ev_out.ok.copy()
+    phi, nu, sw, ev_of, ev_fit, ev_out = _base(ctx, fit_split, held_out)
+    mask_fit, mask_out = ev_fit.ok.copy(), ev_out.ok.copy()
     t_fit = np.asarray(ctx.sessions[fit_split].t)[ctx.sessions[fit_split].rows]
     gap_base = gap = mean_square(ev_out, mask_out)
+    # a model-form error of each residual component proportional to the deflection (weighted as r)
+    defl = _deflection(ctx.sessions[fit_split], ctx.sessions[fit_split].rows)
+    shape_error = defl[:, None, None] * np.diag(sw)[None]
     findings: dict[str, Finding] = {}
     selected: list[str] = []
-    nonneg = np.concatenate([cols[c.name] for c in lay.cands if c.nonnegative] or [np.zeros(0, int)]).astype(int)
     level = ALPHA / len(lay.cands)
     tried: set[str] = set()  # passed a screen, then failed the held-out check: not fitted again
     while len(selected) < MAX_EFFECTS:
         remaining = [c for c in lay.cands if c.name not in selected and c.name not in tried]
         screens = {}
         for c in remaining:
-            sc = score_test(ev_fit, cols[c.name], t_fit, c.nonnegative, mask_fit)
+            sc = score_test(ev_fit, cols[c.name], t_fit, c.nonnegative, mask_fit,
+                            extra_nuisance=shape_error if c.present_at_rest else None)
             screens[c.name] = sc
             verdict = "absent" if _inside_relevance(c, sc.phi_hat, sc.cov) else "not_detectable"
             findings[c.name] = Finding(c.name, verdict, sc.p_value, sc.statistic, None,

@@ -163,8 +163,9 @@ def report_md(result, where_base, meta) -> str:
 
 
 def run(dataset: Path, out: Path, seed: int = 0, calibration: Path | None = None, cache: Path | None = None,
-        progress: bool = True) -> dict:
-    """Diagnose one dataset; returns the diagnosis.json dict (also written to out)."""
+        progress: bool = True):
+    """Diagnose one dataset: (the diagnosis.json dict, also written to out; the
+    calibration.diagnosis Context it ran on)."""
     from calibration import chain as ch
     from calibration import diagnosis as dg
     from calibration import identify as idf
@@ -193,9 +194,11 @@ def run(dataset: Path, out: Path, seed: int = 0, calibration: Path | None = None
     where_final = dg.where(ctx, final, mask, "test")
     K = ctx.sessions["test"].markers.shape[1]
     unweighted = lambda ev: float(np.mean(np.linalg.norm((ev.r[mask][:, :2 * K] / sw[:2 * K]).reshape(-1, K, 2), axis=-1)))
+    force_err = lambda ev: float(np.mean(np.abs(ev.r[mask][:, -1] / sw[-1])) * idf.FORCE_SCALE)  # [N]
     meta = {"dataset": str(dataset), "rig": data.rig, "seed": seed, "calibration": {**info, "E": float(np.exp(mp.log_E)),
                                                                                     "scale": float(np.exp(mp.log_scale))},
             "marker_err_mm_base": unweighted(base), "marker_err_mm_final": unweighted(final),
+            **({"force_err_n_base": force_err(base), "force_err_n_final": force_err(final)} if data.rig == "finger" else {}),
             "wall_s": time.time() - t0}
     doc = {"ranking": [{k: f[k] for k in ("effect", "verdict", "gap_reduction_pct", "params", "p_value", "statistic",
                                           "note")} for f in result["ranking"]],
@@ -203,12 +206,18 @@ def run(dataset: Path, out: Path, seed: int = 0, calibration: Path | None = None
            "selected": result["selected"], "gap_base": result["gap_base"], "gap_final": result["gap_final"],
            "frames": result["frames"], "untested": result["untested"], "screen_level": result["screen_level"],
            "thresholds": {"alpha": dg.ALPHA, "min_reduction": dg.MIN_REDUCTION, "block_s": dg.BLOCK_S},
-           "weights": np.asarray(sw).tolist(), **meta}
+           "weights": np.asarray(sw).tolist(),
+           # the calibrated model with the named effects switched on (calibration.diagnosis.evaluate
+           # and readings take this phi: what identification and deployment run with them on)
+           "extended_model": {"log_E": float(result["nuisance"][0]), "log_scale": float(result["nuisance"][1]),
+                              "effects": {c.name: dict(zip(c.params, np.asarray(result["phi"])[ctx.lay.slices[c.name]].tolist()))
+                                          for c in ctx.lay.cands if c.name in result["selected"]}},
+           **meta}
     write_json(out / "diagnosis.json", doc)
     atomic_write(out / "report.md", report_md(result, where_base, meta))
     plots(out, ctx, base, final, where_base, where_final, result)
     say(f"wrote {out}/diagnosis.json, report.md, diagnosis.png")
-    return doc
+    return doc, ctx
 
 
 def main(argv=None):
@@ -220,7 +229,7 @@ def main(argv=None):
     ap.add_argument("--cache", type=Path, default=None, help="folder of the cached reduced chain (default: --out)")
     args = ap.parse_args(argv)
     jax.config.update("jax_enable_x64", True)
-    doc = run(args.dataset, args.out, args.seed, args.calibration, args.cache)
+    doc, _ = run(args.dataset, args.out, args.seed, args.calibration, args.cache)
     print(json.dumps({"selected": doc["selected"], "ranking": [(f["effect"], f["verdict"]) for f in doc["ranking"]],
                       "gap_base": doc["gap_base"], "gap_final": doc["gap_final"], "wall_s": doc["wall_s"]}))
     return 0

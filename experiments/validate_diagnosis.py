@@ -1,0 +1,169 @@
+"""The diagnosis checked blind: run it on recordings whose effect it is not told, then score it
+against the lab's truth (a benchmark; run it in the background).
+
+    python -m experiments.validate_diagnosis [--rigs strip finger] [--out results/validate_diagnosis]
+                                             [--reg-seeds 3]
+
+Step 1 (blind): `experiments.diagnose.run` on each bundled recording of the rigs (datasets/<rig>_*,
+the tracker's clip sets excepted) and on the no-effect recording with --reg-seeds regressor training
+seeds; each result is kept in OUT/<dataset>[_seed<k>]/ and reused when present (the benchmark resumes).
+Step 2 (scoring, the only step that opens truth.json):
+- detectability, decided here from the truth before the figures: an effect is detectable in its
+  recording when its own contribution to the held-out gap (base model's mean marker error [mm],
+  plus for the finger its mean force error [N] over 0.5 N) over the no-effect recording exceeds 3
+  sigma of that gap's spread over the no-effect runs (regressor seeds; lab seeds where recorded);
+- the confusion matrix (true effect x first `present` effect, "none" where none);
+- top1_accuracy (among detectable single-effect recordings, the first present effect is the true
+  one), false_present_rate (present verdicts on no-effect runs over candidates tested),
+  location_accuracy (the "where" dimension that stands out most against the no-effect recording is
+  diagnosis.EXPECTED_DIMENSION of the true effect), shrinkage_ratio (held-out reduction with the
+  named effects over the reduction the true effect gives, fitted by the same machinery), and the
+  recovered magnitudes of the effects found beside the truth's.
+Prints one JSON line {top1_accuracy, false_present_rate, location_accuracy, shrinkage_ratio,
+n_recordings, n_detectable, ...}; writes OUT/validation.json.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+
+
+def _gap(doc) -> float:
+    """The held-out gap in absolute units: mean marker error [mm] (+ finger force error / 0.5 N)."""
+    return float(doc["marker_err_mm_base"] + doc.get("force_err_n_base", 0.0) / 0.5)
+
+
+def _dimension_spread(where: dict, dim: str) -> np.ndarray:
+    if dim == "body":
+        return np.array([v["share"] * len(where["body"]) for v in where["body"]])
+    return np.array([v["excess"] if v["excess"] is not None else 1.0 for v in where[dim].values()])
+
+
+def location(doc, none_doc) -> str | None:
+    """The dimension of "where" that stands out most against the no-effect recording: the
+    largest spread (max - min) of the slices' excess shares, minus the no-effect's."""
+    best, out = -np.inf, None
+    for dim in doc["where"]["base"]:
+        if dim in ("path", "force_share") or dim not in none_doc["where"]["base"]:
+            continue
+        a, b = _dimension_spread(doc["where"]["base"], dim), _dimension_spread(none_doc["where"]["base"], dim)
+        if a.shape != b.shape:
+            continue
+        v = np.ptp(a) - np.ptp(b)
+        if v > best:
+            best, out = v, dim
+    return out
+
+
+def blind_runs(root: Path, rigs, out: Path, reg_seeds: int, cache: Path):
+    """Step 1: the diagnosis on every recording (no truth opened). Returns {run name: (dataset
+    dir, regressor seed)} and keeps each result's directory under out."""
+    from experiments import diagnose
+
+    runs = {}
+    for rig in rigs:
+        for d in sorted(root.glob(f"{rig}_*")):
+            if d.name.endswith("_clip") or not (d / "dataset.json").exists():
+                continue
+            runs[d.name] = (d, 0)
+            if d.name == f"{rig}_none":
+                for k in range(1, reg_seeds):
+                    runs[f"{d.name}_seed{k}"] = (d, k)
+    contexts = {}
+    for i, (name, (d, seed)) in enumerate(runs.items()):
+        target = out / name
+        if (target / "diagnosis.json").exists():
+            continue
+        t = time.time()
+        doc, ctx = diagnose.run(d, target, seed=seed, cache=cache, progress=False)
+        contexts[name] = ctx
+        print(f"[{i + 1}/{len(runs)}] {name}: named {doc['selected'] or 'nothing'} ({time.time() - t:.0f} s)", flush=True)
+    return runs, contexts
+
+
+def score(root: Path, runs: dict, out: Path, contexts: dict, cache: Path) -> dict:
+    """Step 2: the truth opened, the figures of the module docstring."""
+    from calibration import diagnosis as dg
+    from experiments import diagnose
+
+    docs = {n: json.loads((out / n / "diagnosis.json").read_text()) for n in runs}
+    truth = {n: json.loads((d / "truth.json").read_text()) for n, (d, _) in runs.items()}
+    rows, confusion = [], {}
+    for rig in sorted({doc["rig"] for doc in docs.values()}):
+        none_runs = [n for n in docs if docs[n]["rig"] == rig and not truth[n]["config"]["effects"]]
+        none_gaps = np.array([_gap(docs[n]) for n in none_runs])
+        sigma = float(np.std(none_gaps, ddof=1)) if len(none_gaps) > 1 else float("nan")
+        base_none = docs[f"{rig}_none"]
+        for n, doc in docs.items():
+            if doc["rig"] != rig:
+                continue
+            effects = sorted(truth[n]["config"]["effects"])
+            true = "none" if not effects else effects[0] if len(effects) == 1 else "several"
+            named = [f["effect"] for f in doc["ranking"] if f["verdict"] == "present"]
+            contribution = _gap(doc) - _gap(base_none)
+            row = {"run": n, "rig": rig, "true": true, "true_params": truth[n]["config"]["effects"],
+                   "named": named, "first_present": named[0] if named else "none",
+                   "contribution": contribution, "sigma_none": sigma,
+                   "detectable": bool(true not in ("none", "several") and contribution > 3 * sigma),
+                   "candidates_tested": len(doc["ranking"]), "untested": true in dg.UNTESTED}
+            if true not in ("none", "several"):
+                row["location"] = location(doc, base_none)
+                row["location_expected"] = dg.EXPECTED_DIMENSION.get(true)
+                found = next((f for f in doc["ranking"] if f["effect"] == true), None)
+                row["recovered"] = found["params"] if found and found["verdict"] == "present" else None
+                if row["detectable"] and not row["untested"] and named:
+                    ctx = contexts.get(n) or diagnose.run(runs[n][0], out / n, seed=runs[n][1], cache=cache,
+                                                          progress=False)[1]
+                    red_true, _ = dg.reduction_with(ctx, [true])
+                    red_named = doc["gap_base"] and 1 - doc["gap_final"] / doc["gap_base"]
+                    row["shrinkage_ratio"] = float(red_named / red_true) if red_true > 0 else None
+            rows.append(row)
+            confusion.setdefault(true, {}).setdefault(row["first_present"], 0)
+            confusion[true][row["first_present"]] += 1
+    single = [r for r in rows if r["detectable"]]
+    nones = [r for r in rows if r["true"] == "none"]
+    located = [r for r in rows if r["detectable"] and r.get("location_expected")]
+    shrink = [r["shrinkage_ratio"] for r in rows if r.get("shrinkage_ratio") is not None]
+    summary = {
+        "top1_accuracy": float(np.mean([r["first_present"] == r["true"] for r in single])) if single else None,
+        "false_present_rate": float(sum(len(r["named"]) for r in nones) / max(1, sum(r["candidates_tested"] for r in nones))),
+        "location_accuracy": float(np.mean([r["location"] == r["location_expected"] for r in located])) if located else None,
+        "shrinkage_ratio": float(np.mean(shrink)) if shrink else None,
+        "n_recordings": len(rows),
+        "n_detectable": {rig: sum(r["detectable"] for r in rows if r["rig"] == rig) for rig in {r["rig"] for r in rows}},
+        "n_untested_effects_recorded": sum(r["untested"] for r in rows),
+    }
+    return {"summary": summary, "confusion": confusion, "rows": rows}
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--data", type=Path, default=Path("datasets"))
+    ap.add_argument("--rigs", nargs="+", default=["strip", "finger"])
+    ap.add_argument("--out", type=Path, default=Path("results/validate_diagnosis"))
+    ap.add_argument("--reg-seeds", type=int, default=3, help="regressor seeds on the no-effect recording (noise spread)")
+    args = ap.parse_args(argv)
+    jax.config.update("jax_enable_x64", True)
+    from fem_jax.files import write_json
+
+    t0 = time.time()
+    cache = args.out / "cache"
+    runs, contexts = blind_runs(args.data, args.rigs, args.out, args.reg_seeds, cache)
+    result = score(args.data, runs, args.out, contexts, cache)
+    result["summary"]["wall_s"] = time.time() - t0
+    write_json(args.out / "validation.json", result)
+    for r in result["rows"]:
+        print(f"{r['run']:32s} true {r['true']:20s} named {','.join(r['named']) or '-':30s} "
+              f"contribution {r['contribution']:+.4f} (3 sigma {3 * r['sigma_none']:.4f}) "
+              f"{'detectable' if r['detectable'] else ''} loc {r.get('location')}/{r.get('location_expected')}")
+    print(json.dumps(result["summary"]))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
