@@ -43,8 +43,10 @@ chi-square with an estimated variance); a single non-negative parameter is teste
 
 **Fit, held-out verdict, forward selection.** A passing candidate is fitted (Gauss-Newton on the
 fit split, with the already named effects and the nuisance) and scored on the held-out split:
-`present` needs the screen and a held-out reduction of the mean squared gap of at least
-MIN_REDUCTION; the strongest present effect is switched on and the rest re-screened (greedy
+`present` needs the screen, a held-out reduction of the mean squared gap of at least
+MIN_REDUCTION, and a fitted value whose 95 % interval (block sandwich) excludes zero in at least
+one parameter (added after the first blind validation run named sensor relaxation on the
+viscoelastic strip with both its intervals across zero: CHANGELOG); the strongest present effect is switched on and the rest re-screened (greedy
 forward selection, held-out stopping). Otherwise an effect whose fitted interval (95 %, block
 sandwich covariance) lies inside its RELEVANCE (a magnitude too small to matter) is `absent`;
 one whose interval reaches past it is `not_detectable` at this noise level. These thresholds are
@@ -727,7 +729,9 @@ def diagnose(ctx: Context, fit_split: str = "val", held_out: str = "test", progr
             # the interval of the fitted value: the sandwich at the fit (its u is ~0 there)
             params = _param_report(c, phi_c[cols[name]], sc_c.cov)
             lost = int((~ev_o.ok & mask_out).sum())  # frames the extended model no longer estimates
-            if reduction >= MIN_REDUCTION and lost <= MAX_LOST * mask_out.sum():
+            se = np.sqrt(np.maximum(np.diag(sc_c.cov), 0.0))
+            excludes_null = bool(np.any(np.abs(phi_c[cols[name]]) > 1.96 * se))
+            if reduction >= MIN_REDUCTION and lost <= MAX_LOST * mask_out.sum() and excludes_null:
                 findings[name] = Finding(name, "present", pv, screens[name].statistic, 100 * reduction, params,
                                          f"held-out gap {g_cur:.4g} -> {g_new:.4g} ({lost} frames not estimated)")
                 selected.append(name)
@@ -738,7 +742,8 @@ def diagnose(ctx: Context, fit_split: str = "val", held_out: str = "test", progr
             verdict = "absent" if _inside_relevance(c, phi_c[cols[name]], sc_c.cov) else "not_detectable"
             findings[name] = Finding(name, verdict, pv, screens[name].statistic, 100 * reduction, params,
                                      f"passed the screen; held-out gap {g_cur:.4g} -> {g_new:.4g} (need "
-                                     f"{100 * MIN_REDUCTION:.0f} % less), {lost} frames not estimated")
+                                     f"{100 * MIN_REDUCTION:.0f} % less), {lost} frames not estimated, fitted "
+                                     f"interval {'excludes' if excludes_null else 'includes'} zero")
         if not added:
             break
         ev_fit = ev_of(phi, nu, fit_split)
