@@ -765,7 +765,7 @@ def _deflection(s: Session, rows):
     return np.linalg.norm(m - rest, axis=-1).max(axis=1)
 
 
-def slices(ctx: Context, name: str, rig_force=None) -> dict:
+def slices(ctx: Context, name: str) -> dict:
     """Named boolean frame masks of session `name`'s frames with a regressor input: phase
     (loading / unloading by the sign of the deflection's rate), rate terciles, time thirds,
     zero load, and (finger) pressure and force terciles."""

@@ -78,7 +78,7 @@ def reduced_chain(est, mp, cache: Path):
     return red
 
 
-def plots(out: Path, ctx, base, final, where_base, where_final, result):
+def plots(out: Path, ctx, base, final, result):
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -215,7 +215,7 @@ def run(dataset: Path, out: Path, seed: int = 0, calibration: Path | None = None
            **meta}
     write_json(out / "diagnosis.json", doc)
     atomic_write(out / "report.md", report_md(result, where_base, meta))
-    plots(out, ctx, base, final, where_base, where_final, result)
+    plots(out, ctx, base, final, result)
     say(f"wrote {out}/diagnosis.json, report.md, diagnosis.png")
     return doc, ctx
 
