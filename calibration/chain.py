@@ -1,12 +1,12 @@
 """The end-to-end chain: resistances -> regressor -> shape targets -> estimate -> markers and force.
 
-The estimator is fem_jax's (devices.strip_model / finger_model with their default meshes and
-inverse problems): the strip's five well-posed pads from the sensor-point angles; the finger's
+The estimator is fem_jax's for a device file (fem_jax.devices: its mesh, material and inverse
+problem), e.g. the strip's five well-posed pads from the sensor-point angles, or the finger's
 known pressure and one unknown contact force at the arm's known point from the sensor-point
-positions. The finger uses one InverseSpec (one compilation) for all contact points: the
-spec's pad is re-pointed per frame by swapping that pad's load weights in the model pytree
-(a traced leaf, so no recompilation); its regulariser weight S stays that of the first pad,
-which only rescales the tiny eps term.
+positions. A device whose contact is "one" a frame (the finger) uses one InverseSpec (one
+compilation) for all its contact points: the spec's pad is re-pointed per frame by swapping
+that pad's load weights in the model pytree (a traced leaf, so no recompilation); its
+regulariser weight S stays that of the first pad, which only rescales the tiny eps term.
 
 Model parameters enter as a small pytree `ModelParams(log_E, log_scale)` so that gradient
 descent works on log scales (both are positive and span decades); `theta` of a fit is
@@ -24,7 +24,7 @@ import numpy as np
 
 from fem_jax import devices as dv
 from fem_jax import inverse as inv
-from fem_jax.model import Model, effector_positions, make_params
+from fem_jax.model import Model, effector_positions
 from fem_jax.solver import canonical_params
 
 
@@ -41,44 +41,58 @@ def model_params(E: float, scale: float = 1.0) -> ModelParams:
 
 @dataclass(frozen=True, eq=False)
 class Estimator:
-    """A rig's estimator: the model, its inverse problem and (finger) the known contact
-    points x [m] with their pad indices in the model."""
+    """A device's estimator: the device, its model, its inverse problem and (contact "one" a
+    frame) the contact points' x [m], in the order of device.contact_pads."""
 
-    rig: str
+    device: dv.Device
     model: Model
     spec: inv.InverseSpec
     pad_x: tuple = ()
 
+    @property
+    def rig(self) -> str:
+        return self.device.id
+
+    @property
+    def moving_contact(self) -> bool:
+        """One contact a frame at a known point (the spec's pad re-pointed per frame)."""
+        return self.device.contact == "one"
+
+    @property
+    def n_known(self) -> int:
+        return sum(self.spec.known)
+
     def model_for(self, pad_x: float | None) -> Model:
         """The model whose actuated pad (the spec's) sits at the contact point pad_x [m]."""
-        if self.rig == "strip":
+        if not self.moving_contact:
             return self.model
         k = int(np.argmin([abs(x - pad_x) for x in self.pad_x]))
         if abs(self.pad_x[k] - pad_x) > 1e-4:
-            raise ValueError(f"finger: no estimator pad at x = {pad_x * 1e3:.1f} mm; pads at "
+            raise ValueError(f"{self.rig}: no estimator pad at x = {pad_x * 1e3:.1f} mm; pads at "
                              f"{[round(x * 1e3, 1) for x in self.pad_x]} mm")
-        w = self.model.pad_weights.at[0].set(self.model.pad_weights[k])
-        d = self.model.pad_dirs.at[0].set(self.model.pad_dirs[k])
+        names = self.model.static.pad_names
+        j, k = names.index(self.spec.actuators[self.n_known]), names.index(self.device.contact_pads[k])
+        w = self.model.pad_weights.at[j].set(self.model.pad_weights[k])
+        d = self.model.pad_dirs.at[j].set(self.model.pad_dirs[k])
         return replace(self.model, pad_weights=w, pad_dirs=d)
 
 
-def make_estimator(rig: str) -> Estimator:
-    if rig == "strip":
-        model = dv.strip_model()
-        return Estimator(rig, model, dv.strip_spec(model, make_params(model, **dv.STRIP_MATERIAL)))
-    if rig == "finger":
-        model = dv.finger_model()
-        spec = dv.finger_spec(model, make_params(model, **dv.FINGER_MATERIAL), pad=model.static.pad_names[0])
-        return Estimator(rig, model, spec, tuple(dv.FingerGeometry().pad_positions))
-    raise ValueError(f"unknown rig {rig!r}")
+def make_estimator(device: str | dv.Device) -> Estimator:
+    """The estimator of a device (a Device, a shipped id or a .toml path): its default mesh and
+    inverse problem (contact "one": the spec at its first contact pad, re-pointed per frame)."""
+    dev = device if isinstance(device, dv.Device) else dv.load(device)
+    model = dv.device_model(dev)
+    params = dv.device_params(model, dev)
+    if dev.contact == "all":
+        return Estimator(dev, model, dv.device_spec(model, dev, params))
+    spec = dv.device_spec(model, dev, params, pads=dev.contact_pads[0])
+    return Estimator(dev, model, spec, tuple(float(dev.pad_position(p)[0]) for p in dev.contact_pads))
 
 
 def fem_params(est: Estimator, mp: ModelParams):
-    """fem_jax Params of the estimator's model for E, scale (loads zero; nu and density as in
-    devices)."""
-    mat = dv.STRIP_MATERIAL if est.rig == "strip" else dv.FINGER_MATERIAL
-    return make_params(est.model, E=jnp.exp(mp.log_E), nu=mat["nu"], scale=jnp.exp(mp.log_scale),
-                       density=mat["density"])
+    """fem_jax Params of the estimator's model for E, scale (loads zero; nu and density the
+    device's)."""
+    return dv.device_params(est.model, est.device, E=jnp.exp(mp.log_E), scale=jnp.exp(mp.log_scale))
 
 
 # A measured pressure this far outside the estimator's range (as a fraction of the range) is
@@ -104,50 +118,50 @@ def measured_pressure(est: Estimator, pressure) -> np.ndarray:
 
 
 def known_values(est: Estimator, pressure) -> jnp.ndarray:
-    """The known actuation (n_known,) of one frame: the finger's measured pressure [Pa]
-    (checked by `measured_pressure`), nothing on the strip."""
-    if est.rig == "strip":
+    """The known actuation (n_known,) of one frame: the measured chamber pressure [Pa] (checked
+    by `measured_pressure`) of a device with one, else nothing."""
+    if not est.device.has_pressure:
         return jnp.zeros(0)
     return jnp.reshape(jnp.asarray(measured_pressure(est, pressure), float), (1,))
 
 
 def estimate_frames(est: Estimator, mp: ModelParams, targets, pressure, pad_x, progress=False):
     """Run the estimator over frames (warm-started): targets (n, m), pressure (n,) [Pa], pad_x
-    (n,) [m] contact point per frame (finger). Returns force (n,) [N] (finger: the contact force;
-    strip: NaN), markers (n, n_markers, 2) [m], status (n,) (inverse.Status; POOR_FIT and every
+    (n,) [m] contact point per frame (contact "one"). Returns force (n,) [N] (contact "one": the
+    contact force; else NaN), markers (n, n_markers, 2) [m], status (n,) (inverse.Status; POOR_FIT and every
     other non-CONVERGED frame is a failed frame). ValueError for a measured pressure out of range."""
     from tqdm import tqdm
 
     params = canonical_params(fem_params(est, mp))
     spec = est.spec
     n = len(targets)
-    pressure = measured_pressure(est, pressure) if est.rig == "finger" else pressure
+    pressure = measured_pressure(est, pressure) if est.device.has_pressure else pressure
     force = np.full(n, np.nan)
     markers = np.zeros((n, est.model.effectors["markers"][0].shape[0], 2))
     status = np.zeros(n, int)
     prev = None
     for k in tqdm(range(n), disable=not progress, desc=f"estimate {est.rig}", unit="frame", leave=False):
-        model = est.model_for(None if est.rig == "strip" else float(pad_x[k]))
-        kv = known_values(est, pressure[k]) if est.rig == "finger" else ()
+        model = est.model_for(float(pad_x[k]) if est.moving_contact else None)
+        kv = known_values(est, pressure[k]) if est.device.has_pressure else ()
         res = inv.estimate(model, spec, params, targets[k], kv, previous=prev, check=False)
         status[k] = int(res.status)
         markers[k] = np.asarray(res.markers)[:, (0, 2)]
-        if est.rig == "finger":
-            force[k] = float(res.lam[1])
+        if est.moving_contact:
+            force[k] = float(res.lam[est.n_known])
         prev = res if status[k] == inv.Status.CONVERGED else None
     return force, markers, status
 
 
 def chain_frame(est: Estimator, mp: ModelParams, target, pressure, pad_x, previous=None):
-    """Differentiable chain of one frame: (force [N] (finger) or 0, markers (n_markers, 2) [m],
+    """Differentiable chain of one frame: (force [N] (contact "one") or 0, markers (n_markers, 2) [m],
     EstimateResult) -- gradients w.r.t. mp and target by implicit differentiation of the
     equilibrium and of the estimator's optimality conditions (inverse.differentiable_estimate).
     Only a frame whose res.status is Status.CONVERGED is an estimate: callers mask the others."""
-    model = est.model_for(None if est.rig == "strip" else float(pad_x))
+    model = est.model_for(float(pad_x) if est.moving_contact else None)
     params = fem_params(est, mp)
     kv = known_values(est, pressure)
     lam, U, res = inv.differentiable_estimate(model, est.spec, params, target, kv, previous=previous)
-    force = lam[1] if est.rig == "finger" else jnp.asarray(0.0)
+    force = lam[est.n_known] if est.moving_contact else jnp.asarray(0.0)
     return force, effector_positions(model, U, "markers")[:, (0, 2)], res
 
 
@@ -174,43 +188,47 @@ class ReducedChain:
 
 
 def reduced_chain(est: Estimator, mp: ModelParams, progress: bool = False) -> ReducedChain:
-    """Train the rig's reduced chain at the material mp (it serves other E and scale too: the
+    """Train the device's reduced chain at the material mp (it serves other E and scale too: the
     body's energy is linear in E, the scale multiplies stiffness and pressure, and the batched
     estimator moves its predictors with them; the constraint layer's penalty is the inexact
-    term). The strip: devices.reduced_training's box. The finger: REDUCED_SAMPLES_PER_POINT
-    full-order solves at each contact point (pressure and that pad's force uniform in their
-    ranges), so that one basis spans the four points' shapes."""
+    term). Contact "all" (the strip): the device file's [reduced] box. Contact "one" (the
+    finger): REDUCED_SAMPLES_PER_POINT full-order solves at each contact point (the pressure, if
+    any, and that pad's force uniform in their ranges), so that one basis spans every point's
+    shapes."""
     import time
     from fem_jax import reduced as rd
 
     t = time.perf_counter()
     params = canonical_params(fem_params(est, mp))
-    if est.rig == "strip":
+    if not est.moving_contact:
         spec = replace(est.spec, qp="jax")
-        rm = rd.build_reduced(est.model, spec, params, **dv.reduced_training("strip", spec),
+        rm = rd.build_reduced(est.model, spec, params, **dv.reduced_training(est.device),
                               n_predictors=REDUCED_PREDICTORS, progress=progress)
         return ReducedChain({None: (rm, spec)}, time.perf_counter() - t)
-    names = list(est.model.static.pad_names)
-    box = dv.finger_spec(est.model, params, pad=names[0])
-    spec_all = inv.make_spec(est.model, params, ("pressure",) + tuple(names), (True,) + (False,) * len(names),
-                             (0.0,) * (1 + len(names)), (box.upper[0],) + (box.upper[1],) * len(names),
-                             box.effector, box.readout, noise=box.noise, eps=box.eps, qp="jax")
+    dev, nk = est.device, est.n_known
+    pads = dev.contact_pads
+    spec_all = dv.device_spec(est.model, dev, params, pads=pads, qp="jax")
     rng = np.random.default_rng(0)
     n = REDUCED_SAMPLES_PER_POINT
-    samples = np.zeros((n * len(names), spec_all.n))
-    for k in range(len(names)):
-        samples[k * n:(k + 1) * n, 0] = box.upper[0] * rng.random(n)
-        samples[k * n:(k + 1) * n, 1 + k] = box.upper[1] * rng.random(n)
+    lo, hi = np.asarray(spec_all.lower), np.asarray(spec_all.upper)
+    samples = np.zeros((n * len(pads), spec_all.n))
+    for k in range(len(pads)):
+        rows = slice(k * n, (k + 1) * n)
+        samples[rows, :nk] = lo[:nk] + (hi[:nk] - lo[:nk]) * rng.random((n, nk))
+        samples[rows, nk + k] = lo[nk + k] + (hi[nk + k] - lo[nk + k]) * rng.random(n)
     base = rd.build_reduced(est.model, spec_all, params, samples=samples, pod_tol=POD_TOL, ecsw_tol=ECSW_TOL,
                             n_predictors=0,
                             progress=progress)
-    # one inverse problem (the spec's pad is the model's first) re-pointed per contact point by
-    # swapping that pad's projected load into the first row, as `Estimator.model_for` does on
-    # the full model: one compilation serves every point
-    spec = dv.finger_spec(est.model, params, pad=names[0], qp="jax")
+    # one inverse problem (the spec's pad) re-pointed per contact point by swapping that pad's
+    # projected load into the spec pad's row, as `Estimator.model_for` does on the full model:
+    # one compilation serves every point
+    spec = dv.device_spec(est.model, dev, params, pads=est.spec.actuators[nk:], qp="jax")
+    names = est.model.static.pad_names
+    j = names.index(spec.actuators[nk])
     samples = rd.predictor_samples(spec, REDUCED_PREDICTORS)
-    rms = [rd.with_predictors(replace(base, pad_r=base.pad_r.at[0].set(base.pad_r[k])), spec, params, samples, progress)
-           for k in range(len(names))]
+    rms = [rd.with_predictors(replace(base, pad_r=base.pad_r.at[j].set(base.pad_r[names.index(p)])), spec, params,
+                              samples, progress)
+           for p in pads]
     n = min(rm.snap_q.shape[0] for rm in rms)  # equal table sizes (a sample may not converge): one compilation
     trim = lambda rm: replace(rm, snap_q=rm.snap_q[:n], snap_lam=rm.snap_lam[:n], snap_dq=rm.snap_dq[:n])
     return ReducedChain({x: (trim(rm), spec) for x, rm in zip(est.pad_x, rms)}, time.perf_counter() - t)
@@ -218,7 +236,7 @@ def reduced_chain(est: Estimator, mp: ModelParams, progress: bool = False) -> Re
 
 def estimate_frames_reduced(est: Estimator, red: ReducedChain, mp: ModelParams, targets, pressure, pad_x):
     """`estimate_frames` on the reduced chain, batched (every frame independent): force (n,) [N]
-    (strip: NaN), markers (n, n_markers, 2) [m], status (n,) -- frames grouped by contact point."""
+    (contact "all": NaN), markers (n, n_markers, 2) [m], status (n,) -- frames grouped by contact point."""
     from fem_jax import batch as bt
 
     params = canonical_params(fem_params(est, mp))
@@ -226,26 +244,27 @@ def estimate_frames_reduced(est: Estimator, red: ReducedChain, mp: ModelParams, 
     n = len(targets)
     force, status = np.full(n, np.nan), np.zeros(n, int)
     markers = np.zeros((n, est.model.effectors["markers"][0].shape[0], 2))
-    if est.rig == "strip":
+    if est.device.has_pressure:
+        pressure = measured_pressure(est, pressure)
+    if not est.moving_contact:
         groups = {None: np.arange(n)}
     else:
-        pressure = measured_pressure(est, pressure)
         pad_x = np.asarray(pad_x, float)
         groups = {}
         for x in red.problems:
             groups[x] = np.flatnonzero(np.abs(pad_x - x) <= 1e-4)
         missing = np.setdiff1d(np.arange(n), np.concatenate(list(groups.values())))
         if len(missing):
-            raise ValueError(f"finger: no reduced problem for the contact point of {len(missing)} frame(s), first "
+            raise ValueError(f"{est.rig}: no reduced problem for the contact point of {len(missing)} frame(s), first "
                              f"frame {missing[0]} at x = {1e3 * pad_x[missing[0]]:.1f} mm")
     for x, idx in groups.items():
         if not len(idx):
             continue
         rm, spec = red.problems[x]
-        known = None if est.rig == "strip" else np.asarray(pressure)[idx, None]
+        known = np.asarray(pressure)[idx, None] if est.device.has_pressure else None
         res = bt.estimate_batch(rm, spec, params, targets[idx], known)
         status[idx] = np.asarray(res.status)
         markers[idx] = np.asarray(res.markers)[:, :, (0, 2)]
-        if est.rig == "finger":
-            force[idx] = np.asarray(res.lam[:, 1])
+        if est.moving_contact:
+            force[idx] = np.asarray(res.lam[:, est.n_known])
     return force, markers, status

@@ -40,17 +40,18 @@ import numpy as np
 
 __all__ = [
     "CAMERA_FILE", "CLOCK_TOLERANCE_S", "DATASET_FORMAT", "MAX_GAP_INTERVALS", "PIXEL_MARGIN", "PLAUSIBLE",
-    "PROTOCOLS", "RECORDING_FORMAT", "RIGS", "TRUTH_FILE", "UNITS",
+    "PROTOCOLS", "RECORDING_FORMAT", "TRUTH_FILE", "UNITS",
     "Dataset", "DatasetError", "Recording", "SerialFormatError", "Stream",
     "expected_streams", "format_sensor_line", "load_dataset", "load_recording",
     "parse_sensor_line", "resistance_ohm", "stream_meta", "write_dataset", "write_recording",
 ]
 
-DATASET_FORMAT = "fem_jax.dataset/1"
-RECORDING_FORMAT = "fem_jax.recording/1"
+DATASET_FORMAT = "fem_jax.dataset/2"
+RECORDING_FORMAT = "fem_jax.recording/2"
+# version 1 named the device as "rig" ("strip" or "finger"); it is read as version 2's "device"
+_VERSION_1 = {DATASET_FORMAT: "fem_jax.dataset/1", RECORDING_FORMAT: "fem_jax.recording/1"}
 CAMERA_FILE = "camera.json"
 TRUTH_FILE = "truth.json"  # the lab's ground truth: never opened, never listed by the loader
-RIGS = ("strip", "finger")
 PROTOCOLS = ("hand", "arm", "sweep")
 
 
@@ -109,10 +110,10 @@ _SCHEMA: dict[str, dict[str, _Field]] = {
 UNITS: dict[str, dict[str, str]] = {s: {f: d.unit for f, d in fs.items()} for s, fs in _SCHEMA.items()}
 """stream → field → the unit string that meta.json must declare for it (exact match)."""
 
-_META_KEYS = ("format", "rig", "session", "protocol", "duration_s", "streams", "board", "contacts",
+_META_KEYS = ("format", "device", "session", "protocol", "duration_s", "streams", "board", "contacts",
               "pressure_nominal_pa")
 _BOARD_KEYS = ("vcc_v", "r_ref_ohm", "adc_bits", "rate_hz", "divider")
-_DATASET_KEYS = ("format", "rig", "description", "recordings", "camera")
+_DATASET_KEYS = ("format", "device", "description", "recordings", "camera")
 _CAMERA_SHAPES = {"K": (3, 3), "dist": (5,), "R": (3, 3), "t": (3,), "image_size": (2,)}
 # no leading dot: rules out ".", "..", hidden files and the writer's own ".*.partial" directories
 _NAME = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.-]*", re.ASCII)
@@ -157,8 +158,9 @@ class Recording:
         return self.streams[stream]
 
     @property
-    def rig(self) -> str:
-        return self.meta["rig"]
+    def device(self) -> str:
+        """The id of the device recorded (a fem_jax.devices file's `id`)."""
+        return self.meta["device"]
 
     @property
     def session(self) -> str:
@@ -189,11 +191,12 @@ class Recording:
 
 @dataclasses.dataclass(frozen=True, eq=False)
 class Dataset:
-    """A rig's recordings: `camera` is the parsed camera.json (K, dist, R, t, image_size and whatever
-    else the lab's calibration put there), `recordings` maps session → Recording."""
+    """A device's recordings: `device` its id, `camera` the parsed camera.json (K, dist, R, t,
+    image_size and whatever else the lab's calibration put there), `recordings` maps session →
+    Recording."""
 
     path: Path
-    rig: str
+    device: str
     description: str
     camera: dict[str, Any]
     recordings: dict[str, Recording]
@@ -248,8 +251,16 @@ def _relative_path(value: Any, file: Path, field: str) -> PurePosixPath:
 
 
 def _check_format(value: Any, expected: str, file: Path) -> None:
-    if value != expected:
-        raise _error(file, "format", f"unsupported format tag {value!r} (this loader reads {expected!r})")
+    if value not in (expected, _VERSION_1[expected]):
+        raise _error(file, "format", f"unsupported format tag {value!r} (this loader reads {expected!r} "
+                     f"and {_VERSION_1[expected]!r})")
+
+
+def _upgraded(meta: Any, expected: str) -> Any:
+    """A version-1 meta (its device under "rig") as version 2 reads it; anything else unchanged."""
+    if isinstance(meta, dict) and meta.get("format") == _VERSION_1[expected] and "rig" in meta:
+        meta = {("device" if k == "rig" else k): v for k, v in meta.items()}
+    return meta
 
 
 def _first_index(bad: np.ndarray) -> tuple[int, ...]:
@@ -311,9 +322,10 @@ def resistance_ohm(counts: Any, board: Mapping[str, Any]) -> np.ndarray:
 # ------------------------------------------------------------------------------------ recording meta
 
 
-def expected_streams(rig: str, protocol: str) -> tuple[str, ...]:
-    """The streams a recording of this rig and protocol has, no more, no fewer (sorted)."""
-    streams = {"sensor", "camera"} | ({"pressure"} if rig == "finger" else set())
+def expected_streams(protocol: str, pressure: bool) -> tuple[str, ...]:
+    """The streams a recording of this protocol has, no more, no fewer (sorted); pressure: the
+    device has a chamber pressure (then every recording of it has the stream)."""
+    streams = {"sensor", "camera"} | ({"pressure"} if pressure else set())
     return tuple(sorted(streams | ({"force"} if protocol == "arm" else set())))
 
 
@@ -323,10 +335,10 @@ def stream_meta(name: str, rate_hz: float, file: str | None = None) -> dict[str,
 
 
 def _check_recording_meta(meta: Any, file: Path) -> None:
-    """Validate a parsed meta.json (types, tags, the stream set for the rig and protocol, units)."""
+    """Validate a parsed meta.json (types, tags, the stream set for the protocol, units)."""
     _require_keys(meta, _META_KEYS, file)
     _check_format(meta["format"], RECORDING_FORMAT, file)
-    rig = _choice(meta["rig"], RIGS, file, "rig")
+    device = _name(meta["device"], file, "device")
     _name(meta["session"], file, "session")
     protocol = _choice(meta["protocol"], PROTOCOLS, file, "protocol")
     duration = _number(meta["duration_s"], file, "duration_s", positive=True)
@@ -334,8 +346,8 @@ def _check_recording_meta(meta: Any, file: Path) -> None:
     streams = meta["streams"]
     if not isinstance(streams, dict):
         raise _error(file, "streams", "expected a JSON object")
-    expected = expected_streams(rig, protocol)
-    kind = f"a {rig} {protocol} recording has {', '.join(expected)}"
+    expected = expected_streams(protocol, "pressure" in streams)
+    kind = f"{'an' if protocol[0] in 'aeiou' else 'a'} {protocol!r} recording has {', '.join(expected)}"
     for name in expected:
         if name not in streams:
             raise _error(file, "streams", f"missing required stream '{name}' ({kind})")
@@ -390,8 +402,9 @@ def _check_recording_meta(meta: Any, file: Path) -> None:
         t_free = t1
 
     p = meta["pressure_nominal_pa"]
-    if rig == "strip" and p is not None:
-        raise _error(file, "pressure_nominal_pa", f"the strip has no chamber: expected null, got {p!r}")
+    if "pressure" not in streams and p is not None:
+        raise _error(file, "pressure_nominal_pa", f"device {device!r} records no pressure stream: expected null, "
+                     f"got {p!r}")
     if p is not None:
         _number(p, file, "pressure_nominal_pa")
 
@@ -593,7 +606,7 @@ def _check_pixels(camera: Mapping[str, Any], recordings: Mapping[str, Recording]
 def _check_dataset_meta(meta: Any, file: Path) -> None:
     _require_keys(meta, _DATASET_KEYS, file)
     _check_format(meta["format"], DATASET_FORMAT, file)
-    _choice(meta["rig"], RIGS, file, "rig")
+    _name(meta["device"], file, "device")
     if not isinstance(meta["description"], str):
         raise _error(file, "description", f"expected a string, got {meta['description']!r}")
     recs = meta["recordings"]
@@ -612,12 +625,18 @@ def _check_dataset_meta(meta: Any, file: Path) -> None:
 
 
 def _check_consistency(meta: dict[str, Any], recordings: Mapping[str, Recording], file: Path) -> None:
-    """Every recording belongs to the dataset's rig and session, with the same sensor and markers."""
+    """Every recording belongs to the dataset's device and session, with the same sensor, markers
+    and instruments (a pressure stream in all or none)."""
     first = next(iter(recordings.values()))
     for session, rec in recordings.items():
         meta_file = rec.path / "meta.json"
-        if rec.rig != meta["rig"]:
-            raise _error(meta_file, "rig", f"rig mismatch: {file.name} says {meta['rig']!r}, got {rec.rig!r}")
+        if rec.device != meta["device"]:
+            raise _error(meta_file, "device", f"device mismatch: {file.name} says {meta['device']!r}, "
+                         f"got {rec.device!r}")
+        if ("pressure" in rec.streams) != ("pressure" in first.streams):
+            has, lacks = (session, first.session) if "pressure" in rec.streams else (first.session, session)
+            raise _error(meta_file, "streams", f"a pressure stream in recording {has!r} but not in {lacks!r}: "
+                         "one device, one set of instruments")
         if rec.session != session:
             raise _error(meta_file, "session", f"listed as {session!r} in {file.name}, got {rec.session!r}")
         for attr, stream, field in (("n_seg", "sensor", "counts"), ("n_markers", "camera", "markers_px")):
@@ -725,7 +744,7 @@ def load_recording(path: str | Path) -> Recording:
 
 def _load_recording(path: Path, truth: _Truth) -> Recording:
     truth = truth | _truth_files(path, path.parent)
-    meta = _read_json(path / "meta.json", truth)
+    meta = _upgraded(_read_json(path / "meta.json", truth), RECORDING_FORMAT)
     _check_recording_meta(meta, path / "meta.json")
     arrays = {name: _read_npz(path / s["file"], truth) for name, s in meta["streams"].items()}
     return Recording(path=path, meta=meta, streams=_check_recording(meta, arrays, path))
@@ -741,14 +760,14 @@ def load_dataset(path: str | Path) -> Dataset:
     path = Path(path)
     file = path / "dataset.json"
     guard = _truth_files(path)
-    meta = _read_json(file, guard)
+    meta = _upgraded(_read_json(file, guard), DATASET_FORMAT)
     _check_dataset_meta(meta, file)
     camera = _read_json(path / meta["camera"], guard)
     _check_camera(camera, path / meta["camera"])
     recordings = {s: _load_recording(path / rel, guard) for s, rel in meta["recordings"].items()}
     _check_consistency(meta, recordings, file)
     _check_pixels(camera, recordings)
-    return Dataset(path=path, rig=meta["rig"], description=meta["description"], camera=camera,
+    return Dataset(path=path, device=meta["device"], description=meta["description"], camera=camera,
                    recordings=recordings)
 
 
@@ -870,7 +889,7 @@ def write_dataset(path: str | Path, dataset_meta: Mapping[str, Any], camera: Map
                   truth: Mapping[str, Any] | None = None) -> Path:
     """Write a whole dataset directory, atomically and never over an existing one.
 
-    dataset_meta: {"rig", "description"} at least; "format", "camera" ("camera.json") and
+    dataset_meta: {"device", "description"} at least; "format", "camera" ("camera.json") and
     "recordings" ({session: session}) are filled in when absent. camera: the calibration dict
     (K 3×3, dist 5, R 3×3, t 3, image_size [w, h]). recordings: session → (meta, streams) as for
     `write_recording`. truth: the lab's ground truth, written to truth.json, which no loader reads.

@@ -117,12 +117,13 @@ class Candidate(NamedTuple):
     present_at_rest: bool = False
 
 
-def candidates(rig: str, n_markers: int) -> tuple[Candidate, ...]:
-    """The candidate effects that apply to the rig (the finger adds its force and pressure
-    streams). Relevance: 10 ms (a third of a camera frame); 1 % of a segment's spread for the
+def candidates(streams: tuple, n_markers: int) -> tuple[Candidate, ...]:
+    """The candidate effects that apply to recordings with these instrument streams (besides
+    the camera, the reference: "sensor" and, where recorded, "pressure" and "force"; the finger
+    adds a time offset for each and the force sensor's bias and drift). Relevance: 10 ms (a third of a camera frame); 1 % of a segment's spread for the
     hysteresis' width and the coupling; relaxation 2 % and drift 0.5 %/min of log R; 0.1 mm a
     marker axis; 1 deg of tilt; 0.02 N and 0.02 N/min of force bias and drift."""
-    streams = ("sensor", "pressure", "force") if rig == "finger" else ("sensor",)
+    streams = tuple(s for s in ("sensor", "pressure", "force") if s in streams)
     out = [
         Candidate("sensor_hysteresis", ("width",), ("-",), (0.01,), True),
         Candidate("sensor_drift", ("relax_amplitude", "drift_per_min"), ("-", "1/min"), (0.02, 0.005)),
@@ -132,7 +133,7 @@ def candidates(rig: str, n_markers: int) -> tuple[Candidate, ...]:
                   ("m",) * 2 * n_markers, (1e-4,) * 2 * n_markers, present_at_rest=True),
         Candidate("gravity", ("tilt_deg",), ("deg",), (1.0,)),
     ]
-    if rig == "finger":
+    if "force" in streams:
         out.append(Candidate("ft_bias_drift", ("bias_n", "drift_n_per_min"), ("N", "N/min"), (0.02, 0.02)))
     return tuple(out)
 
@@ -182,10 +183,11 @@ class Session(NamedTuple):
     pad_x: np.ndarray
 
 
-# frames used per session: every frame (30 Hz) on the strip, every third (10 Hz) on the finger,
-# whose reduced Newton step costs ~15x the strip's; neighbouring frames at 30 Hz carry nearly
-# the same shape, and the blocks of BLOCK_S keep the statistics honest either way
-FRAME_STRIDE = {"strip": 1, "finger": 3}
+# frames used per session: every frame (30 Hz) for a device with one reduced problem, every
+# third (10 Hz) for one with a problem per contact point (the finger, whose reduced Newton step
+# also costs ~15x the strip's); neighbouring frames at 30 Hz carry nearly the same shape, and
+# the blocks of BLOCK_S keep the statistics honest either way
+FRAME_STRIDE = {"all": 1, "one": 3}
 
 
 def session(data: idf.RigData, name: str, stride: int = 1) -> Session:
@@ -253,10 +255,6 @@ def readings(lay: Layout, phi, s: Session, spread) -> jax.Array:
     return R
 
 
-def regressor_input(rig: str, R):
-    return rg.windows(R, idf.WINDOW) if rig == "strip" else R
-
-
 def camera_markers(lay: Layout, phi, s: Session) -> jax.Array:
     """Camera markers (n, K, 2) [m] with the modelled constant offsets taken off."""
     off = lay.get(phi, "marker_offsets")
@@ -315,14 +313,18 @@ class Context:
     def rig(self) -> str:
         return self.est.rig
 
+    @property
+    def device(self):
+        return self.est.device
 
-def _profile_solution(ctx_reg, rig, lay: Layout, phi, train: Session, spread) -> jax.Array:
+
+def _profile_solution(ctx_reg, device, lay: Layout, phi, train: Session, spread) -> jax.Array:
     """Ridge solution M(phi) ((n_feat + 1), m) of the regressor's output layer on the training
     session under phi, in normalised target units (last row: the bias)."""
     R = readings(lay, phi, train, spread)
-    H = rg.features(ctx_reg, regressor_input(rig, R))
+    H = rg.features(ctx_reg, idf.regressor_inputs(device, R))
     H = H[train.rows - (train.t.shape[0] - H.shape[0])]
-    Y = nominal_shape_vector(rig, camera_markers(lay, phi, train))[train.rows]
+    Y = nominal_shape_vector(device, camera_markers(lay, phi, train))[train.rows]
     norm = ctx_reg.norm
     Yn = (Y - norm.y_mean) / norm.y_std
     Ha = jnp.concatenate([H, jnp.ones((H.shape[0], 1))], 1)
@@ -331,40 +333,42 @@ def _profile_solution(ctx_reg, rig, lay: Layout, phi, train: Session, spread) ->
     return jnp.linalg.solve(Ha.T @ Ha + jnp.diag(reg), Ha.T @ Yn)
 
 
-@partial(jax.jit, static_argnames=("rig", "lay"))
-def _targets(reg, rig, lay: Layout, phi, train: Session, s: Session, spread, M0):
+@partial(jax.jit, static_argnames=("device", "lay"))
+def _targets(reg, device, lay: Layout, phi, train: Session, s: Session, spread, M0):
     """Regressor targets (n_v, m) of session s under phi, its output layer profiled (module
     docstring): W0 + M(phi) - M(0)."""
     last = rg.output_layer(reg)
-    dM = _profile_solution(reg, rig, lay, phi, train, spread) - M0
-    H = rg.features(reg, regressor_input(rig, readings(lay, phi, s, spread)))
+    dM = _profile_solution(reg, device, lay, phi, train, spread) - M0
+    H = rg.features(reg, idf.regressor_inputs(device, readings(lay, phi, s, spread)))
     H = H[s.rows - (s.t.shape[0] - H.shape[0])]  # a window ends at its frame: the strip's first 4 have none
     out = H @ (last.w + dM[:-1]) + last.b + dM[-1]
     return reg.norm.y_mean + reg.norm.y_std * out
 
 
-_targets_jacobian = jax.jit(jax.jacfwd(_targets, argnums=3), static_argnames=("rig", "lay"))
+_targets_jacobian = jax.jit(jax.jacfwd(_targets, argnums=3), static_argnames=("device", "lay"))
 
 
 def targets(ctx: Context, phi, name: str, jacobian: bool = False):
     """Session `name`'s regressor targets (n_v, m) under phi, or their Jacobian (n_v, m, P)."""
     fn = _targets_jacobian if jacobian else _targets
-    return fn(ctx.reg, ctx.rig, ctx.lay, phi, ctx.sessions["train"], ctx.sessions[name], ctx.spread, ctx.M0)
+    return fn(ctx.reg, ctx.device, ctx.lay, phi, ctx.sessions["train"], ctx.sessions[name], ctx.spread, ctx.M0)
 
 
 def make_context(est, red, reg, mp: ch.ModelParams, data: idf.RigData, cands=None) -> Context:
-    cands = candidates(data.rig, data.frames["train"].markers.shape[1]) if cands is None else cands
+    streams = set().union(*(rec.streams for rec in data.recordings.values()))
+    cands = candidates(tuple(streams), data.frames["train"].markers.shape[1]) if cands is None else cands
     lay = layout(cands)
     # the training session keeps every frame: it is the regressor's profile, not a residual
-    sessions = {s: session(data, s, 1 if s == "train" else FRAME_STRIDE.get(data.rig, 1)) for s in data.frames}
+    stride = FRAME_STRIDE[data.device.contact]
+    sessions = {s: session(data, s, 1 if s == "train" else stride) for s in data.frames}
     spread = jnp.asarray(np.log(data.frames["train"].resistance).std(axis=0))
     phi0 = jnp.zeros(lay.size)
-    M0 = _profile_solution(reg, data.rig, lay, phi0, sessions["train"], spread)
+    M0 = _profile_solution(reg, data.device, lay, phi0, sessions["train"], spread)
     return Context(est, red, reg, jnp.stack([mp.log_E, mp.log_scale]), sessions, lay, spread, M0)
 
 
 def _groups(ctx: Context, s: Session, rows):
-    if ctx.rig == "strip":
+    if not ctx.est.moving_contact:
         return [(None, np.arange(len(rows)))]
     pad_x = s.pad_x[rows]
     return [(x, np.flatnonzero(np.abs(pad_x - x) <= 1e-4)) for x in ctx.red.problems]
@@ -402,19 +406,20 @@ def evaluate(ctx: Context, phi, nuisance, name: str, jacobian: bool = True, use_
     phi = jnp.asarray(phi, float)
     nuisance = jnp.asarray(nuisance, float)
     if use_camera_targets:
-        tg = nominal_shape_vector(ctx.rig, camera_markers(lay, phi, s))[rows]
-        dtg = jax.jacfwd(lambda p: nominal_shape_vector(ctx.rig, camera_markers(lay, p, s))[rows])(phi) \
+        tg = nominal_shape_vector(ctx.device, camera_markers(lay, phi, s))[rows]
+        dtg = jax.jacfwd(lambda p: nominal_shape_vector(ctx.device, camera_markers(lay, p, s))[rows])(phi) \
             if jacobian else None
     else:
         tg = targets(ctx, phi, name)
         dtg = targets(ctx, phi, name, jacobian=True) if jacobian else None   # (n_v, m, P)
     cam = camera_markers(lay, phi, s)[rows]
-    finger = ctx.rig == "finger"
-    lo, hi = ctx.est.spec.lower[0], ctx.est.spec.upper[0]
-    known = known_pressure(lay, phi, s, lo, hi)[rows][:, None] if finger else jnp.zeros((len(rows), 0))
+    pressure = ctx.device.has_pressure        # a known, measured actuation
+    force = ctx.est.moving_contact            # the chain's contact force against the force sensor
+    lo, hi = ctx.device.pressure_range or (0.0, 0.0)
+    known = known_pressure(lay, phi, s, lo, hi)[rows][:, None] if pressure else jnp.zeros((len(rows), 0))
     params = model_params(ctx.est, lay, phi, nuisance)
     n, K = len(rows), cam.shape[1]
-    d = 2 * K + (1 if finger else 0)
+    d = 2 * K + (1 if force else 0)
     P = lay.size
     force_pred = np.zeros(n)
     markers = np.zeros((n, K, 2))
@@ -422,11 +427,11 @@ def evaluate(ctx: Context, phi, nuisance, name: str, jacobian: bool = True, use_
     dout_dt = np.zeros((n, d, tg.shape[1]))
     dout_dp = np.zeros((n, d, P + 2))
     # tangent directions: each target component, the model parameters that move (the nuisance
-    # log E, log s and the tilt), and (finger) the pressure's time offset through the known value
+    # log E, log s and the tilt), and the pressure's time offset through the known value
     dparams = jax.jacfwd(lambda v: model_params(ctx.est, lay, v[2:], v[:2]))(jnp.concatenate([nuisance, phi]))
     moving = [j for j in range(P + 2) if jacobian and
               any(float(jnp.max(jnp.abs(leaf[..., j]))) > 0 for leaf in jax.tree_util.tree_leaves(dparams))]
-    dk_all = (np.asarray(jax.jacfwd(lambda p: known_pressure(lay, p, s, lo, hi)[rows])(phi)) if finger and jacobian
+    dk_all = (np.asarray(jax.jacfwd(lambda p: known_pressure(lay, p, s, lo, hi)[rows])(phi)) if pressure and jacobian
               else np.zeros((n, 0)))
     known_dirs = [j for j in range(dk_all.shape[1]) if np.any(dk_all[:, j] != 0)]
     m_t = tg.shape[1]
@@ -459,7 +464,7 @@ def evaluate(ctx: Context, phi, nuisance, name: str, jacobian: bool = True, use_
         if not jacobian:
             continue
         col = np.asarray(dm).reshape(D, ng, -1)
-        col = (np.concatenate([col, np.asarray(dl)[:, :, None]], 2) if finger else col)[:, keep]   # (D, n_g, d)
+        col = (np.concatenate([col, np.asarray(dl)[:, :, None]], 2) if force else col)[:, keep]   # (D, n_g, d)
         dout_dt[g_true] = np.moveaxis(col[:m_t], 0, 2)
         for i, j in enumerate(moving):
             dout_dp[g_true, :, j] += col[m_t + i]
@@ -467,7 +472,7 @@ def evaluate(ctx: Context, phi, nuisance, name: str, jacobian: bool = True, use_
             dout_dp[g_true, :, 2 + j] += col[m_t + len(moving) + i]
     meas_m = np.asarray(cam)
     r_m = (markers - meas_m).reshape(n, -1) / idf.MARKER_SCALE
-    if finger:
+    if force:
         F = measured_force(lay, phi, s)[rows]
         r = np.concatenate([r_m, ((force_pred - np.asarray(F)) / idf.FORCE_SCALE)[:, None]], 1)
     else:
@@ -475,12 +480,12 @@ def evaluate(ctx: Context, phi, nuisance, name: str, jacobian: bool = True, use_
     if not jacobian:
         return Evaluation(r, None, None, ok)
     scale = np.full(d, 1 / idf.MARKER_SCALE)
-    if finger:
+    if force:
         scale[-1] = 1 / idf.FORCE_SCALE
     J = np.einsum("ndm,nmp->ndp", dout_dt, np.asarray(dtg)) + dout_dp[:, :, 2:]
     dcam = np.asarray(jax.jacfwd(lambda p: camera_markers(lay, p, s)[rows])(phi)).reshape(n, 2 * K, P)
     J[:, :2 * K] -= dcam
-    if finger:
+    if force:
         J[:, -1] -= np.asarray(jax.jacfwd(lambda p: measured_force(lay, p, s)[rows])(phi))
     J *= scale[None, :, None]
     N = dout_dp[:, :, :2] * scale[None, :, None]
@@ -674,7 +679,7 @@ def reduction_with(ctx: Context, names, fit_split: str = "val", held_out: str = 
     cols, nonneg = _columns(ctx.lay)
     phi, nu, _, ev_of, ev_fit, ev_out = _base(ctx, fit_split, held_out)
     free = np.concatenate([cols[n] for n in names])
-    phi, nu, _ = fit(ev_of, phi, nu, free, np.intersect1d(free, nonneg), fit_split, ev_fit.ok, ctx.rig == "finger")
+    phi, nu, _ = fit(ev_of, phi, nu, free, np.intersect1d(free, nonneg), fit_split, ev_fit.ok, bool(ctx.device.material.identify))
     ev_o = ev_of(phi, nu, held_out, jacobian=False)
     m = ev_out.ok & ev_o.ok
     return float(1.0 - np.mean(ev_o.r[m] ** 2) / np.mean(ev_out.r[m] ** 2)), phi
@@ -689,7 +694,7 @@ def diagnose(ctx: Context, fit_split: str = "val", held_out: str = "test", progr
     say = progress or (lambda msg: None)
     lay = ctx.lay
     cols, nonneg = _columns(lay)
-    fit_nuisance = ctx.rig == "finger"
+    fit_nuisance = bool(ctx.device.material.identify)  # the calibration identified log E, log s
     say("evaluating the base model")
     phi, nu, sw, ev_of, ev_fit, ev_out = _base(ctx, fit_split, held_out)
     mask_fit, mask_out = ev_fit.ok.copy(), ev_out.ok.copy()
@@ -768,7 +773,7 @@ def _deflection(s: Session, rows):
 def slices(ctx: Context, name: str) -> dict:
     """Named boolean frame masks of session `name`'s frames with a regressor input: phase
     (loading / unloading by the sign of the deflection's rate), rate terciles, time thirds,
-    zero load, and (finger) pressure and force terciles."""
+    zero load, and (where recorded) pressure and force terciles."""
     s = ctx.sessions[name]
     rows = s.rows
     t = np.asarray(s.t)[rows]
@@ -780,7 +785,7 @@ def slices(ctx: Context, name: str) -> dict:
                    "fast": np.abs(rate) > q[1]}
     edges = np.linspace(t[0], t[-1], 4)
     out["time"] = {f"{a - t[0]:.0f}-{b - t[0]:.0f} s": (t >= a) & (t <= b) for a, b in zip(edges[:-1], edges[1:])}
-    if ctx.rig == "finger":
+    if ctx.est.moving_contact:
         F = np.interp(t, np.asarray(s.force_t), np.asarray(s.force)) if s.force.size else np.zeros_like(t)
         zero = F <= idf.CONTACT_N
         p = np.interp(t, np.asarray(s.pressure_t), np.asarray(s.pressure)) if s.pressure.size else np.zeros_like(t)
@@ -821,7 +826,7 @@ def where(ctx: Context, ev: Evaluation, mask, name: str, ev_mech: Evaluation | N
 
     out = {"body": [entry(lambda i, k=k: per_marker[i, k].sum() / total_frame[i].sum(), lambda i: 1.0)
                     for k in range(K)]}
-    if ctx.rig == "finger":
+    if ev.r.shape[1] > 2 * K:  # the contact force's residual
         out["force_share"] = entry(lambda i: e2[i, -1].sum() / total_frame[i].sum(), lambda i: 1.0)
     for dim, groups in slices(ctx, name).items():
         out[dim] = {g: entry(lambda i, m=m: total_frame[i][m[i]].sum() / total_frame[i].sum(), lambda i, m=m: m[i].mean())

@@ -7,13 +7,14 @@ to metres in the bending plane through the rig's camera calibration (calibration
 the base reference marker is taken as coincident with the model's base point (the paper's
 convention), which fixes the camera-to-model translation.
 
-The nominal shape vector is what the estimator's effectors read (fem_jax.devices):
-- strip: the tangent angle [rad] of the sensor line at the 8 sensor points (x = 10..80 mm),
-  from the marker polyline (the first 8 markers sit over the sensor points, on the narrow side
-  at mid-thickness, so in planar bending they share the sensor line's angle);
-- finger: the (x, z) positions [m] of the 8 sensor points on the constraint layer, from the
-  markers on the side at mid-base height moved by half the base thickness along the local
-  normal of the marker polyline.
+The nominal shape vector is what the estimator's effectors read, as the device file's readout
+says (fem_jax.devices); the first markers sit over the sensor points, one each, at the same x:
+- "angles": the tangent angle [rad] of the sensor line at the sensor points, from the marker
+  polyline (the strip: markers on the narrow side at mid-thickness share the sensor line's
+  angle in planar bending);
+- "positions": the (x, z) positions [m] of the sensor points, from the markers over them moved
+  by the sensor's height offset (its z minus the markers' z) along the local normal of the
+  marker polyline (the finger: markers at mid-base height, the sensor on the bottom face).
 Tangents come from the three-point (non-uniform) parabola through each marker and its
 neighbours; the base point is the first polyline vertex.
 """
@@ -48,13 +49,10 @@ class Frames(NamedTuple):
     pads: tuple
 
 
-def base_point(rig: str) -> np.ndarray:
-    """The model's base reference point (x, z) [m]: the marker line at the clamp (x = 0)."""
-    if rig == "strip":
-        return np.array([0.0, dv.StripGeometry().thickness / 2])
-    if rig == "finger":
-        return np.array([0.0, dv.FingerGeometry().base_thickness / 2])
-    raise ValueError(f"unknown rig {rig!r}")
+def base_point(device: dv.Device) -> np.ndarray:
+    """The model's base reference point (x, z) [m]: the marker line (the first marker's height)
+    at the clamp (x = 0)."""
+    return np.array([0.0, device.point_sets["markers"][0, 2]])
 
 
 def _interp(t, ts, values, what):
@@ -67,14 +65,14 @@ def _interp(t, ts, values, what):
     return np.stack([np.interp(t, ts, values[:, j]) for j in range(values.shape[1])], 1)
 
 
-def aligned_frames(rec: Recording, camera: dict) -> Frames:
-    """Frames of a loaded recording given its dataset's camera calibration dict."""
+def aligned_frames(rec: Recording, camera: dict, device: dv.Device) -> Frames:
+    """Frames of a loaded recording of `device` given its dataset's camera calibration dict."""
     calib = CameraCalibration.from_dict(camera)
     cam = rec.streams["camera"]
     t = cam["t"]
     xz = pixels_to_plane(calib, cam["markers_px"])                      # (n, m, 2)
     base = np.median(pixels_to_plane(calib, cam["base_px"]), axis=0)   # the base does not move
-    markers = xz - base + base_point(rec.rig)
+    markers = xz - base + base_point(device)
     R = _interp(t, rec.streams["sensor"]["t"], rec.resistance_ohm, f"{rec.path}/sensor")
     pressure = (_interp(t, rec.streams["pressure"]["t"], rec.streams["pressure"]["pressure_pa"], f"{rec.path}/pressure")
                 if "pressure" in rec.streams else np.zeros_like(t))
@@ -102,23 +100,24 @@ def _tangents(P, xp):
     return d / xp.linalg.norm(d, axis=-1, keepdims=True)
 
 
-def nominal_shape_vector(rig: str, markers):
+def nominal_shape_vector(device: dv.Device, markers):
     """The estimator's target vector from marker positions (n, n_markers, 2) [m] (see module
-    docstring): strip (n, 8) angles [rad]; finger (n, 16) flattened (x, z) positions [m]. A
-    JAX array in gives a JAX array out, traceable (the diagnosis differentiates it with
-    respect to marker offsets); anything else is computed in numpy float64."""
+    docstring): "angles" (n, n_sensor) [rad]; "positions" (n, 2 n_sensor) flattened (x, z) [m]
+    (the strip: 8 angles; the finger: 16 positions). A JAX array in gives a JAX array out,
+    traceable (the diagnosis differentiates it with respect to marker offsets); anything else
+    is computed in numpy float64."""
     xp = jnp if isinstance(markers, jax.Array) else np
     markers = markers if xp is jnp else np.asarray(markers, float)
-    n_sensor = 8
+    sensor_pts = device.point_sets[device.readout["set"]]
+    n_sensor = len(sensor_pts)
     if markers.shape[1] < n_sensor + 1:
         raise ValueError(f"need at least {n_sensor + 1} markers for the shape vector, got {markers.shape[1]}")
-    base = xp.broadcast_to(xp.asarray(base_point(rig)), markers[:, :1].shape)
+    base = xp.broadcast_to(xp.asarray(base_point(device)), markers[:, :1].shape)
     poly = xp.concatenate([base, markers], axis=1)  # base, m0 .. m_last
-    tan = _tangents(poly[:, : n_sensor + 2], xp)  # at m0 .. m7
-    if rig == "strip":
+    tan = _tangents(poly[:, : n_sensor + 2], xp)  # at m0 .. m_{n_sensor - 1}
+    if device.readout["kind"] == "angles":
         return xp.arctan2(tan[..., 1], tan[..., 0])
-    if rig == "finger":
-        normal = xp.stack([-tan[..., 1], tan[..., 0]], -1)
-        sensor = markers[:, :n_sensor] - dv.FingerGeometry().base_thickness / 2 * normal
-        return sensor.reshape(markers.shape[0], -1)
-    raise ValueError(f"unknown rig {rig!r}")
+    normal = xp.stack([-tan[..., 1], tan[..., 0]], -1)
+    offset = float(sensor_pts[0, 2] - device.point_sets["markers"][0, 2])  # [m] sensor below the markers: < 0
+    sensor = markers[:, :n_sensor] + offset * normal
+    return sensor.reshape(markers.shape[0], -1)

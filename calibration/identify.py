@@ -45,6 +45,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from fem_jax import devices as dv
 from fem_jax import inverse as inv
 from fem_jax.files import atomic_write
 from fem_jax.model import effector_positions, full_displacement
@@ -88,28 +89,51 @@ class RigData:
     regressor input (the strip's first WINDOW - 1 frames have no full window); `recordings`
     the loaded sessions (their streams at their own rates, for models of the streams' clocks)."""
 
-    rig: str
+    device: dv.Device
     frames: dict
     Y: dict
     X: dict
     valid: dict
     recordings: dict = dataclasses.field(default_factory=dict)
 
+    @property
+    def rig(self) -> str:
+        return self.device.id
 
-def prepare(path) -> RigData:
+
+def prepare(path, device: dv.Device | None = None) -> RigData:
+    """A dataset prepared for identification; device: the Device the recordings are of
+    (default: the shipped device the dataset names). FitError if the dataset names another."""
     d = load_dataset(path)
+    dev = device or dv.load(d.device)
+    if dev.id != d.device:
+        raise FitError(f"{path}: the dataset records device {d.device!r}, not {dev.id!r} ({dev.path})")
     frames, Y, X, valid = {}, {}, {}, {}
     for s, rec in d.recordings.items():
-        f = aligned_frames(rec, d.camera)
+        if ("pressure" in rec.streams) != dev.has_pressure:
+            raise FitError(f"{rec.path}: device {dev.id!r} ({dev.path}) {'has' if dev.has_pressure else 'has no'} a "
+                           f"chamber pressure, but the recording {'lacks' if dev.has_pressure else 'has'} a pressure stream")
+        f = aligned_frames(rec, d.camera, dev)
         frames[s] = f
-        Y[s] = nominal_shape_vector(d.rig, f.markers)
-        if d.rig == "strip":
-            X[s] = rg.windows(f.resistance, WINDOW)
-            valid[s] = np.arange(WINDOW - 1, len(f.t))
-        else:
-            X[s] = f.resistance
-            valid[s] = np.arange(len(f.t))
-    return RigData(d.rig, frames, Y, X, valid, dict(d.recordings))
+        Y[s] = nominal_shape_vector(dev, f.markers)
+        X[s] = regressor_inputs(dev, f.resistance)
+        valid[s] = np.arange(len(f.t) - len(X[s]), len(f.t))
+    return RigData(dev, frames, Y, X, valid, dict(d.recordings))
+
+
+def regressor_inputs(device: dv.Device, resistance) -> np.ndarray:
+    """The regressor's inputs from resistances (n, n_seg) [ohm] (numpy or JAX, traceable):
+    "cnn_window", each frame's last WINDOW frames (n - WINDOW + 1, WINDOW, n_seg), the first
+    WINDOW - 1 frames having none; "mlp", the resistances themselves."""
+    return rg.windows(resistance, WINDOW) if device.readout["regressor"] == "cnn_window" else resistance
+
+
+def init_regressor(device: dv.Device, key, n_seg: int, n_out: int, norm=None):
+    """A fresh regressor of the device's kind (readout.regressor: "cnn_window", the strip's CNN
+    over the last WINDOW frames; "mlp", the finger's per-frame MLP)."""
+    if device.readout["regressor"] == "cnn_window":
+        return rg.init_strip_cnn(key, n_seg=n_seg, window=WINDOW, n_out=n_out, norm=norm)
+    return rg.init_finger_mlp(key, n_seg=n_seg, n_out=n_out, norm=norm)
 
 
 def regressor_targets(params, data: RigData, session: str) -> np.ndarray:
@@ -134,8 +158,7 @@ def fit_regressor(data: RigData, key, steps: int = 3000, lr: float = 2e-3, batch
     (params, loss history (steps,)); FitError on non-finite training frames (named)."""
     x, y = training_set(data)
     k_init, k_fit = jax.random.split(key)
-    init = rg.init_strip_cnn if data.rig == "strip" else rg.init_finger_mlp
-    params = init(k_init, n_seg=x.shape[-1], n_out=y.shape[1], norm=rg.fit_normalisation(x, y))
+    params = init_regressor(data.device, k_init, x.shape[-1], y.shape[1], norm=rg.fit_normalisation(x, y))
     return rg.fit(params, x, y, steps, lr, min(batch, len(x)), k_fit)
 
 
@@ -218,15 +241,14 @@ def fit_scale(est: ch.Estimator, mp: ch.ModelParams, targets, frames: Frames, id
 
 def staged_calibration(est: ch.Estimator, data: RigData, key, stride: int = 8):
     """The staged calibration (module docstring, steps 1-3): (regressor params, ModelParams,
-    info {"regressor_loss_final", "sweep_marker_rms_m" (finger)}). The strip's E and scale stay
-    nominal (not identified: no force data, gravity off)."""
-    from fem_jax import devices as dv
-
+    info {"regressor_loss_final", "sweep_marker_rms_m" (when E is identified)}). A device whose
+    file identifies neither E nor scale (the strip: no force data, gravity off) keeps its
+    nominal E and scale 1."""
     reg, hist = fit_regressor(data, key)
     info = {"regressor_loss_final": float(np.mean(hist[-50:]))}
-    if data.rig != "finger":
-        return reg, ch.model_params(dv.STRIP_MATERIAL["E"], 1.0), info
-    e_fit = fit_E_sweeps(est, data, dv.FINGER_MATERIAL["E"])
+    if not data.device.material.identify:
+        return reg, ch.model_params(data.device.material.E, 1.0), info
+    e_fit = fit_E_sweeps(est, data, data.device.material.E)
     val = data.frames["val"]
     idx = contact_frames(val, stride)
     targets = regressor_targets(reg, data, "val")[np.searchsorted(data.valid["val"], idx)]
@@ -296,7 +318,7 @@ def joint_loss_terms(theta, est: ch.Estimator, data: RigData, batch: dict, key, 
     for k in batch["chain"]:
         row = int(np.searchsorted(data.valid[session], k))
         target = rg.apply(reg, jnp.asarray(data.X[session][row: row + 1]))[0]
-        pad = None if data.rig == "strip" else float(np.array(f.pads)[f.pad[k]])
+        pad = float(np.array(f.pads)[f.pad[k]]) if est.moving_contact else None
         force, markers, res = ch.chain_frame(est, mp, target, f.pressure[k], pad, previous=warm.get(k))
         # the status is concrete here: the estimate runs on stop_gradient inputs
         if int(res.status) != inv.Status.CONVERGED:
@@ -305,9 +327,9 @@ def joint_loss_terms(theta, est: ch.Estimator, data: RigData, batch: dict, key, 
             continue
         warm[k] = res
         # relative to each marker's distance from the base, in %: the scoring metric's weighting
-        dist = np.linalg.norm(f.markers[k] - base_point(data.rig), axis=-1)
+        dist = np.linalg.norm(f.markers[k] - base_point(data.device), axis=-1)
         m_err.append(jnp.mean(jnp.sum((markers - f.markers[k]) ** 2, -1) / (0.01 * dist) ** 2))
-        if data.rig == "finger":
+        if est.moving_contact:
             f_err.append(((force - f.force[k]) / FORCE_SCALE) ** 2)
     if len(batch["chain"]) and len(failed) == len(batch["chain"]):
         raise FitError(f"joint loss: no chain frame estimated: session {session!r}, frames {list(failed)} "
@@ -373,7 +395,7 @@ def reduced_chain_terms(est: ch.Estimator, red: ch.ReducedChain, mp: ch.ModelPar
         weight = jnp.asarray(np.arange(size) < len(g), float)
         k = frames[rows]
         known = (np.zeros((size, 0)) if pad_x is None else ch.measured_pressure(est, f.pressure[k])[:, None])
-        dist = np.linalg.norm(f.markers[k] - base_point(data.rig), axis=-1)
+        dist = np.linalg.norm(f.markers[k] - base_point(data.device), axis=-1)
         parts.append((rows, k, weight, known, dist, rm, spec))
     # the mean over converged frames needs their count first: statuses come from a forward pass
     # inside the same jitted call, so the count is applied as the cotangent's scale after it
@@ -382,7 +404,7 @@ def reduced_chain_terms(est: ch.Estimator, red: ch.ReducedChain, mp: ch.ModelPar
         t = targets[rows]
         out = _reduced_chain_vjp(rm, spec, jax.lax.stop_gradient(params), jax.lax.stop_gradient(t), jnp.asarray(known),
                                  jnp.asarray(f.markers[k]), jnp.asarray(dist), jnp.asarray(np.nan_to_num(f.force[k])),
-                                 weight, jnp.asarray([1.0, 1.0 if data.rig == "finger" else 0.0]))
+                                 weight, jnp.asarray([1.0, 1.0 if est.moving_contact else 0.0]))
         status = np.asarray(out[2])
         ok = (status == inv.Status.CONVERGED) & (np.asarray(weight) > 0)
         n_ok += int(ok.sum())
@@ -392,7 +414,6 @@ def reduced_chain_terms(est: ch.Estimator, red: ch.ReducedChain, mp: ch.ModelPar
     if not n_ok:
         raise FitError(f"joint loss: no chain frame estimated on the reduced chain: session 'val', frames "
                        f"{rg.listed(np.asarray(list(failed)))} (status {_status_names(failed.values())})")
-    is_finger = data.rig == "finger"
     m_terms, f_terms = [], []
     for (m_sum, f_sum, _, g_p, g_t), t in outs:
         # the marker and force sums share the cotangent (1, 1): the surrogate carries their
@@ -402,7 +423,7 @@ def reduced_chain_terms(est: ch.Estimator, red: ch.ReducedChain, mp: ch.ModelPar
         m_terms.append(_linear_surrogate(m_sum / n_ok, (g_p, g_t), (params, t)))
         f_terms.append(f_sum / n_ok)
     terms = {"chain_markers": sum(m_terms)}
-    if is_finger:
+    if est.moving_contact:
         terms["chain_force"] = jax.lax.stop_gradient(sum(f_terms))
     return terms, failed
 
@@ -422,7 +443,7 @@ def validation_split(data: RigData) -> tuple[np.ndarray, np.ndarray]:
     blocks, not alternating frames, because neighbouring frames are nearly the same shape.
     Candidates: the finger's frames in contact, the strip's frames with a regressor input."""
     f = data.frames["val"]
-    pool = contact_frames(f) if data.rig == "finger" else data.valid["val"]
+    pool = contact_frames(f) if data.device.contact == "one" else data.valid["val"]
     odd = (np.floor((f.t[pool] - f.t[0]) / SELECT_BLOCK_S).astype(int) % 2) == 1
     return pool[~odd], pool[odd]
 
@@ -437,22 +458,22 @@ def selection_frames(data: RigData, n: int) -> np.ndarray:
     return _evenly(validation_split(data)[1], n)
 
 
-def frame_errors(rig: str, markers, cam_markers, F_hat, F, status):
+def frame_errors(device: dv.Device, markers, cam_markers, F_hat, F, status):
     """Per-frame errors of estimates: the one scoring policy of the selection score and the
     experiment's test scores.
 
     markers, cam_markers: (n, k, 2) estimated and camera markers [m]; F_hat, F: (n,) estimated
-    and measured contact force [N] (finger; ignored on the strip); status: (n,) estimate status.
+    and measured contact force [N] (contact "one" a frame; else ignored); status: (n,) estimate status.
     Returns (marker_pct (n, k): |estimated - camera| / that marker's distance to the base [%];
-    force_pct (n,): |F_hat - F| / FORCE_RANGE [%], NaN on the strip).
+    force_pct (n,): |F_hat - F| / FORCE_RANGE [%], NaN without a single contact force).
     A frame whose status is not Status.CONVERGED (failed, or POOR_FIT: no shape the actuators
     can make fits its target) counts as FAILED_PCT in both, rather than being dropped: dropping
     it would score a fit that fails the hard frames better than one that estimates them."""
     ok = np.asarray(status) == inv.Status.CONVERGED
-    dist = np.linalg.norm(cam_markers - base_point(rig), axis=-1)
+    dist = np.linalg.norm(cam_markers - base_point(device), axis=-1)
     marker_pct = np.where(ok[:, None], 100 * np.linalg.norm(markers - cam_markers, axis=-1) / dist, FAILED_PCT)
     force_pct = np.full(len(ok), np.nan)
-    if rig == "finger":
+    if device.contact == "one":
         force_pct = np.where(ok, 100 * np.abs(np.asarray(F_hat) - F) / FORCE_RANGE, FAILED_PCT)
     return marker_pct, force_pct
 
@@ -466,8 +487,8 @@ def selection_score(theta, est: ch.Estimator, data: RigData, idx) -> float:
     targets = regressor_targets(theta["regressor"], data, "val")[rows]
     pad_x = np.array(f.pads)[f.pad[idx]] if f.pads else np.zeros(len(idx))
     F_hat, markers, status = ch.estimate_frames(est, theta["model"], targets, f.pressure[idx], pad_x)
-    marker_pct, force_pct = frame_errors(data.rig, markers, f.markers[idx], F_hat, f.force[idx], status)
-    per_frame = marker_pct.mean(axis=1) + (force_pct if data.rig == "finger" else 0.0)
+    marker_pct, force_pct = frame_errors(data.device, markers, f.markers[idx], F_hat, f.force[idx], status)
+    per_frame = marker_pct.mean(axis=1) + (force_pct if data.device.contact == "one" else 0.0)
     return float(per_frame.mean())
 
 

@@ -45,6 +45,7 @@ from tqdm import tqdm  # noqa: E402
 
 import fem_jax as fj  # noqa: E402
 from fem_jax import devices as dv  # noqa: E402
+from fem_jax import parametric as pm  # noqa: E402
 from fem_jax import inverse as inv  # noqa: E402
 from fem_jax.model import Pad  # noqa: E402
 
@@ -232,11 +233,12 @@ def _batch_row(device, model, rm, spec, params, targets, known, markers_true, fo
 
 
 def bench_finger(frames, qp, reduced_qp=None, batch_frames=1000, chunk=None):
-    model = dv.finger_model()
-    p = fj.make_params(model, **dv.FINGER_MATERIAL)
-    spec = dv.finger_spec(model, p, pad="x42mm", qp=qp)
+    dev = dv.load("finger")
+    model = dv.device_model(dev)
+    p = dv.device_params(model, dev)
+    spec = dv.device_spec(model, dev, p, pads="x42mm", qp=qp)
     s = np.linspace(0, 1, frames)
-    pressure = 1.5e3 * dv.FINGER_PRESSURE_SCALE * np.minimum(1.0, 3 * s)
+    pressure = 1.5e3 * pm.FINGER_PRESSURE_SCALE * np.minimum(1.0, 3 * s)
     force = 5.0 * np.clip(np.sin(np.pi * (s - 0.3) / 0.6), 0, None) * (s > 0.3) * (s < 0.9)
     j = model.static.pad_names.index("x42mm")
     truth = lambda k: p._replace(pressure=jnp.asarray(pressure[k]), forces=p.forces.at[j].set(force[k]))
@@ -257,7 +259,7 @@ def bench_finger(frames, qp, reduced_qp=None, batch_frames=1000, chunk=None):
 
         rspec = dataclasses.replace(spec, qp=reduced_qp)
         row, rm = _reduced_row("finger", model, rspec, p, targets, known, U_true, results,
-                               dv.reduced_training("finger", spec), force_err)
+                               dv.reduced_training(dev), force_err)
         rows.append(row)
         if batch_frames:
             markers = np.array([np.asarray(fj.effector_positions(model, U, "markers")) for U in U_true])
@@ -266,16 +268,16 @@ def bench_finger(frames, qp, reduced_qp=None, batch_frames=1000, chunk=None):
 
 
 def bench_strip(frames, qp, reduced_qp=None, batch_frames=1000, chunk=None):
-    g = dv.StripGeometry()
+    dev, g = dv.load("strip"), pm.StripGeometry()
     extra = (Pad("t50mm", (0.050, g.width / 2, 0.0), (0.0, 0.0, -1.0), g.pad_radius),
              Pad("t100mm", (0.100, g.width / 2, 0.0), (0.0, 0.0, -1.0), g.pad_radius))
-    model = fj.build_model(dv.strip_mesh(), "neo_hookean", pads=dv.strip_pads(g) + extra)
-    p = fj.make_params(model, **dv.STRIP_MATERIAL)
-    spec = dv.strip_spec(model, p, qp=qp)  # the well-posed five of the paper's six pads
-    six = dv.strip_spec(model, p, pads=tuple(n for n in model.static.pad_names if n.startswith("f")), qp=qp)
+    model = fj.build_model(dv.device_mesh(dev), dev.material.law, pads=dev.pads + extra)
+    p = dv.device_params(model, dev)
+    spec = dv.device_spec(model, dev, p, qp=qp)  # the well-posed five of the paper's six pads
+    six = dv.device_spec(model, dev, p, pads=dev.pad_names, qp=qp)
     _, W6, _ = inv.effector_response_jit(model, six, p, jnp.zeros(model.static.n_free))
     s = np.linspace(0, 2 * np.pi, frames)
-    f_max = 0.5 * dv.strip_nominal_force()
+    f_max = 0.5 * pm.strip_nominal_force()
     a = f_max * np.sin(s)
     b = -0.6 * f_max * np.sin(2 * s + 0.5)
     i, k = model.static.pad_names.index("t50mm"), model.static.pad_names.index("t100mm")
@@ -292,7 +294,7 @@ def bench_strip(frames, qp, reduced_qp=None, batch_frames=1000, chunk=None):
     if reduced_qp:
         rspec = dataclasses.replace(spec, qp=reduced_qp)
         row, rm = _reduced_row("strip", model, rspec, p, targets, np.zeros((frames, 0)), U_true, results,
-                               dv.reduced_training("strip", spec))
+                               dv.reduced_training(dev))
         rows.append(row)
         if batch_frames:
             markers = np.array([np.asarray(fj.effector_positions(model, U, "markers")) for U in U_true])
@@ -301,11 +303,15 @@ def bench_strip(frames, qp, reduced_qp=None, batch_frames=1000, chunk=None):
     return rows
 
 
+# each shipped device's benchmark: its own synthetic load sequence (bench_strip, bench_finger)
+SCENARIOS = {"strip": bench_strip, "finger": bench_finger}
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=300)
     ap.add_argument("--qp", default="clarabel", choices=inv.QP_BACKENDS)
-    ap.add_argument("--devices", nargs="+", default=["strip", "finger"])
+    ap.add_argument("--devices", nargs="+", default=list(SCENARIOS), choices=list(SCENARIOS))
     ap.add_argument("--reduced-qp", default="jax", choices=inv.QP_BACKENDS,
                     help="QP backend of the reduced-model rows (Clarabel's host round trip is ~2 ms)")
     ap.add_argument("--no-reduced", action="store_true", help="skip the reduced-model rows")
@@ -315,8 +321,7 @@ def main(argv=None):
                     help="frames vmapped together in the batched chain (default fem_jax.batch.DEFAULT_CHUNK)")
     a = ap.parse_args(argv)
     for device in a.devices:
-        rows = (bench_strip if device == "strip" else bench_finger)(a.frames, a.qp, None if a.no_reduced else a.reduced_qp,
-                                                                    a.batch_frames, a.chunk)
+        rows = SCENARIOS[device](a.frames, a.qp, None if a.no_reduced else a.reduced_qp, a.batch_frames, a.chunk)
         for row in rows:
             print(json.dumps(row), flush=True)
 

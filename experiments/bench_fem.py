@@ -35,17 +35,15 @@ import fem_jax as fj  # noqa: E402
 from fem_jax import devices as dv  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
-DEVICES = {
-    "strip": dict(build=dv.strip_model, max_cell=dv.STRIP_MAX_CELL, min_cell=dv.STRIP_MIN_CELL),
-    "finger": dict(build=dv.finger_model, max_cell=dv.FINGER_MAX_CELL, min_cell=dv.FINGER_MIN_CELL),
-}
 
 
 def _refined(device: str, k: float):
-    """The device's default mesh with every cell size (largest and, where graded, smallest) / k."""
-    spec = DEVICES[device]
-    min_cell = None if spec["min_cell"] is None else spec["min_cell"] / k
-    return spec["build"](max_cell=tuple(c / k for c in spec["max_cell"]), min_cell=min_cell)
+    """The device's model on its default mesh with every cell size (largest and, where graded,
+    smallest) / k."""
+    dev = dv.load(device)
+    m = dev.mesh
+    min_cell = None if m["min_cell"] is None else m["min_cell"] / k
+    return dv.device_model(dev, max_cell=tuple(c / k for c in m["max_cell"]), min_cell=min_cell)
 
 
 def _tip_displacement(model, U):
@@ -88,12 +86,12 @@ def _jaxfem(model, params) -> tuple[float | None, str | None]:
     if not py.exists():
         return None, "jax-fem environment absent: run experiments/jaxfem/setup_env.sh"
     mesh = model.static.mesh
-    g = dv.StripGeometry()
+    length, width, thickness = np.ptp(mesh.nodes, axis=0)  # the strip: a box
     with tempfile.TemporaryDirectory() as d:
         npz = Path(d) / "mesh.npz"
         force = float(params.forces[-1])
         np.savez(npz, nodes=mesh.nodes, cells=mesh.cells, clamped=mesh.node_sets["clamped"],
-                 load_face_x=g.length, traction=np.array([0.0, 0.0, -force / (g.width * g.thickness)]),
+                 load_face_x=length, traction=np.array([0.0, 0.0, -force / (width * thickness)]),
                  E=float(params.E), nu=float(params.nu))
         # --abs-tol: jax-fem's residual has a higher round-off floor than rel_tol * |f_ext| here
         out = subprocess.run([str(py), str(ROOT / "experiments" / "jaxfem" / "solve_npz.py"), str(npz), "--abs-tol", "1e-10"],
@@ -106,14 +104,14 @@ def _jaxfem(model, params) -> tuple[float | None, str | None]:
 
 def _reduced_forward(device: str, model, params, u_full, repeats: int) -> dict:
     """The nominal solve from rest on the deployment estimator's reduced model (trained on its
-    inverse problem's actuation box; the strip's on all six pads): time and tip error against
-    the full model's solution u_full (n_free,)."""
+    inverse problem's actuation box; a device solving for all its contact pads at once, the strip,
+    on all of its pads, six): time and tip error against the full model's solution u_full (n_free,)."""
     from fem_jax import reduced as rd
+    dev = dv.load(device)
     p0 = fj.scale_loads(params, 0.0)  # the material, unloaded
-    spec = (dv.strip_spec(model, p0, pads=model.static.pad_names) if device == "strip"
-            else dv.finger_spec(model, p0))
+    spec = dv.device_spec(model, dev, p0, pads=dev.pad_names if dev.contact == "all" else None)
     t = time.perf_counter()
-    rm = rd.build_reduced(model, spec, p0, **dv.reduced_training(device, spec), progress=False)
+    rm = rd.build_reduced(model, spec, p0, **dv.reduced_training(dev), progress=False)
     train_s = time.perf_counter() - t
     res = rd.reduced_equilibrium(rm, params)  # warm-up compile
     ms = _median_ms(lambda: rd.reduced_equilibrium(rm, params).u, max(repeats, 30))
@@ -126,9 +124,8 @@ def _reduced_forward(device: str, model, params, u_full, repeats: int) -> dict:
 
 
 def bench(device: str, repeats: int, reference: bool, jaxfem: bool, reduced: bool) -> dict:
-    spec = DEVICES[device]
     model = _refined(device, 1.0)
-    params = dv.nominal_params(model, device)
+    params = dv.nominal_params(model, dv.load(device))
     solve = lambda p: fj.equilibrium(model, p)
     res = solve(params)  # warm-up compile
     forward_ms = _median_ms(lambda: solve(params).u, repeats)
@@ -148,7 +145,7 @@ def bench(device: str, repeats: int, reference: bool, jaxfem: bool, reduced: boo
         deflections, dofs = [], []
         for k in (1.0, 2.0, 3.0):
             m = model if k == 1.0 else _refined(device, k)
-            d, r = _tip_deflection(m, dv.nominal_params(m, device))
+            d, r = _tip_deflection(m, dv.nominal_params(m, dv.load(device)))
             print(f"  {device}: mesh cells / {k:g}: {m.static.n_free} DOFs, tip {1e3 * d:.4f} mm, "
                   f"converged {bool(r.converged)}", file=sys.stderr, flush=True)
             deflections.append(d if bool(r.converged) else np.nan)
@@ -174,7 +171,7 @@ def bench(device: str, repeats: int, reference: bool, jaxfem: bool, reduced: boo
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=15)  # this machine varies: a median of 15
-    ap.add_argument("--devices", nargs="+", default=list(DEVICES))
+    ap.add_argument("--devices", nargs="+", default=["strip", "finger"], help="shipped ids or device files (.toml)")
     ap.add_argument("--skip-reference", action="store_true")
     ap.add_argument("--skip-jaxfem", action="store_true")
     ap.add_argument("--skip-reduced", action="store_true", help="skip training the reduced model")

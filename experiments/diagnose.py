@@ -50,12 +50,11 @@ def calibrate(est, data, key, out: Path, calibration: Path | None):
     staged calibration of the dataset, saved to out/calibration.npz."""
     from calibration import chain as ch
     from calibration import identify as idf
-    from calibration import regressors as rg
     from fem_jax.files import atomic_write
 
-    init = rg.init_strip_cnn if data.rig == "strip" else rg.init_finger_mlp
     x, y = idf.training_set(data)
-    template = {"regressor": init(key, n_seg=x.shape[-1], n_out=y.shape[1]), "model": ch.model_params(1.0, 1.0)}
+    template = {"regressor": idf.init_regressor(data.device, key, x.shape[-1], y.shape[1]),
+                "model": ch.model_params(1.0, 1.0)}
     if calibration is not None:
         theta = _tree_from_npz(calibration, template)
         return theta["regressor"], theta["model"], {"calibration": str(calibration)}
@@ -163,20 +162,22 @@ def report_md(result, where_base, meta) -> str:
 
 
 def run(dataset: Path, out: Path, seed: int = 0, calibration: Path | None = None, cache: Path | None = None,
-        progress: bool = True):
+        progress: bool = True, device: Path | None = None):
     """Diagnose one dataset: (the diagnosis.json dict, also written to out; the
-    calibration.diagnosis Context it ran on)."""
+    calibration.diagnosis Context it ran on). device: the device file the recordings are of
+    (default: the shipped device the dataset names)."""
     from calibration import chain as ch
     from calibration import diagnosis as dg
     from calibration import identify as idf
+    from fem_jax import devices as dv
     from fem_jax.files import atomic_write, write_json
 
     t0 = time.time()
     say = (lambda m: print(f"[diagnose {time.time() - t0:6.1f} s] {m}", flush=True)) if progress else (lambda m: None)
     out.mkdir(parents=True, exist_ok=True)
     cache = cache or out
-    data = idf.prepare(dataset)
-    est = ch.make_estimator(data.rig)
+    data = idf.prepare(dataset, dv.load(device) if device else None)
+    est = ch.make_estimator(data.device)
     say(f"{dataset}: {data.rig}, sessions {sorted(data.frames)}; calibrating")
     reg, mp, info = calibrate(est, data, jax.random.PRNGKey(seed), out, calibration)
     say("reduced chain")
@@ -198,7 +199,7 @@ def run(dataset: Path, out: Path, seed: int = 0, calibration: Path | None = None
     meta = {"dataset": str(dataset), "rig": data.rig, "seed": seed, "calibration": {**info, "E": float(np.exp(mp.log_E)),
                                                                                     "scale": float(np.exp(mp.log_scale))},
             "marker_err_mm_base": unweighted(base), "marker_err_mm_final": unweighted(final),
-            **({"force_err_n_base": force_err(base), "force_err_n_final": force_err(final)} if data.rig == "finger" else {}),
+            **({"force_err_n_base": force_err(base), "force_err_n_final": force_err(final)} if est.moving_contact else {}),
             "wall_s": time.time() - t0}
     doc = {"ranking": [{k: f[k] for k in ("effect", "verdict", "gap_reduction_pct", "params", "p_value", "statistic",
                                           "note")} for f in result["ranking"]],
@@ -227,9 +228,11 @@ def main(argv=None):
     ap.add_argument("--seed", type=int, default=0, help="PRNG seed of the regressor's training")
     ap.add_argument("--calibration", type=Path, default=None, help="a calibration.npz a previous run wrote")
     ap.add_argument("--cache", type=Path, default=None, help="folder of the cached reduced chain (default: --out)")
+    ap.add_argument("--device", type=Path, default=None,
+                    help="the device file (.toml) the recordings are of (default: the shipped one the dataset names)")
     args = ap.parse_args(argv)
     jax.config.update("jax_enable_x64", True)
-    doc, _ = run(args.dataset, args.out, args.seed, args.calibration, args.cache)
+    doc, _ = run(args.dataset, args.out, args.seed, args.calibration, args.cache, device=args.device)
     print(json.dumps({"selected": doc["selected"], "ranking": [(f["effect"], f["verdict"]) for f in doc["ranking"]],
                       "gap_base": doc["gap_base"], "gap_final": doc["gap_final"], "wall_s": doc["wall_s"]}))
     return 0

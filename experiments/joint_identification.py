@@ -28,7 +28,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
-def score(rig, est, mp, reg, data, stride, with_camera):
+def score(est, mp, reg, data, stride, with_camera):
     """Scores of one fitted model on the test session (see module docstring)."""
     from calibration import chain as ch
     from calibration import identify as idf
@@ -41,24 +41,24 @@ def score(rig, est, mp, reg, data, stride, with_camera):
     pad_x = np.array(f.pads)[f.pad[idx]] if f.pads else np.zeros(len(idx))
     F, contact = f.force[idx], f.force[idx] > idf.CONTACT_N
     F_hat, markers, status = ch.estimate_frames(est, mp, targets, f.pressure[idx], pad_x, progress=True)
-    marker_pct, force_pct = idf.frame_errors(rig, markers, f.markers[idx], F_hat, F, status)
+    marker_pct, force_pct = idf.frame_errors(est.device, markers, f.markers[idx], F_hat, F, status)
     out = {"frames": int(len(idx)), "converged": int(np.sum(status == Status.CONVERGED)), "status": status.tolist(),
            "position_err_pct": marker_pct.mean(axis=0).tolist(), "t": f.t[idx].tolist(),
            "markers_est": markers.tolist()}
-    if rig == "finger":
+    if est.moving_contact:
         out["force_err_sensor_pct"] = float(force_pct[contact].mean())
         out["force_sensor"] = F_hat.tolist()
         out["force_measured"] = F.tolist()
         if with_camera:
             F_cam, m_cam, st = ch.estimate_frames(est, mp, data.Y["test"][idx], f.pressure[idx], pad_x, progress=True)
-            force_cam_pct = idf.frame_errors(rig, m_cam, f.markers[idx], F_cam, F, st)[1]
+            force_cam_pct = idf.frame_errors(est.device, m_cam, f.markers[idx], F_cam, F, st)[1]
             out["force_err_camera_pct"] = float(force_cam_pct[contact].mean())
             out["converged_camera"] = int(np.sum(st == Status.CONVERGED))
             out["force_camera"] = F_cam.tolist()
     return out
 
 
-def score_reduced(rig, est, red, mp, reg, data, full):
+def score_reduced(est, red, mp, reg, data, full):
     """The reduced chain (batched, `chain.estimate_frames_reduced`) on *every* test frame, and
     its distance to the full chain's estimates on the frames `full` (a `score` result) scored:
     the two must agree within the reduced model's own error."""
@@ -74,7 +74,7 @@ def score_reduced(rig, est, red, mp, reg, data, full):
     t = time.perf_counter()
     F_hat, markers, status = ch.estimate_frames_reduced(est, red, mp, targets, f.pressure[idx], pad_x)
     wall = time.perf_counter() - t
-    marker_pct, force_pct = idf.frame_errors(rig, markers, f.markers[idx], F_hat, F, status)
+    marker_pct, force_pct = idf.frame_errors(est.device, markers, f.markers[idx], F_hat, F, status)
     ok = status == Status.CONVERGED
     out = {"frames": int(len(idx)), "converged": int(ok.sum()), "wall_s": round(wall, 2),
            "position_err_pct": marker_pct.mean(axis=0).tolist()}
@@ -85,7 +85,7 @@ def score_reduced(rig, est, red, mp, reg, data, full):
     d = np.linalg.norm(markers[common][both] - np.asarray(full["markers_est"])[both], axis=-1)
     out["vs_full_frames"] = int(both.sum())
     out["vs_full_markers_max_pct_of_length"] = float(100 * d.max() / length) if d.size else None
-    if rig == "finger":
+    if est.moving_contact:
         out["force_err_sensor_pct"] = float(force_pct[contact].mean())
         df = np.abs(F_hat[common][both] - np.asarray(full["force_sensor"])[both])
         out["vs_full_force_max_pct_of_5N"] = float(100 * df.max() / idf.FORCE_RANGE) if df.size else None
@@ -96,49 +96,49 @@ def checkpoint_path(out_dir: Path, rig: str) -> Path:
     return out_dir / f"joint_{rig}_ckpt.npz"
 
 
-# per rig: the strip has no frames with known load points (hand pushes only), so its joint
-# steps are regressor steps. A finger full-chain frame costs ~3 s with its gradient (~0.6 s
+# per bundled dataset: the strip has no frames with known load points (hand pushes only) and its
+# device file identifies neither E nor scale, so its joint steps are regressor steps. A finger full-chain frame costs ~3 s with its gradient (~0.6 s
 # when theta has not moved), a selection frame ~1 s; with --reduced-chain the finger's chain
 # term runs on the batched reduced chain over n_chain_reduced (120) of the fit blocks' 481
 # known-load frames instead. Measured alternatives: 8 chain frames, 6
 # steps at lr 0.03 (14 min in all) overfit its 8 frames (selected on 12 frames, worse test
 # force); 3 random frames a step were noise-dominated. 16 fixed frames x 10 steps (21 min on
 # 2 cores) improved every finger test figure.
-JOINT_OPTIONS = {"strip": dict(steps=10, n_select=24, fit_model=False),
+JOINT_OPTIONS = {"strip": dict(steps=10, n_select=24),
                  "finger": dict(steps=10, n_chain=16, n_select=16, lr_model=0.02)}
 
 
 def run_rig(rig, data_dir, out_dir, stride, steps, key, reduced=False, reduced_chain=False):
     from calibration import chain as ch
     from calibration import identify as idf
-    from fem_jax import devices as dv
 
     data = idf.prepare(data_dir / f"{rig}_realistic")
-    opts = idf.JointOptions(**(JOINT_OPTIONS[rig] | ({"steps": steps} if steps else {})
-                               | ({"chain": "reduced"} if reduced_chain and rig == "finger" else {})))
+    est = ch.make_estimator(data.device)
+    opts = idf.JointOptions(**(JOINT_OPTIONS[rig] | {"fit_model": bool(data.device.material.identify)}
+                               | ({"steps": steps} if steps else {})
+                               | ({"chain": "reduced"} if reduced_chain and est.moving_contact else {})))
     if checkpoint_path(out_dir, rig).exists():  # one of other data or options fails now, not after the staged fit
         idf.check_checkpoint(checkpoint_path(out_dir, rig), data, opts, key)
-    est = ch.make_estimator(rig)
     reg, mp, info = idf.staged_calibration(est, data, key, stride)
     res = {**info, "joint_chain": opts.chain,
            "joint_chain_frames": int(len(idf.chain_frames(data, opts.n_chain_reduced if opts.chain == "reduced"
                                                            else opts.n_chain)))}
     staged = {"E": float(np.exp(mp.log_E)), "scale": float(np.exp(mp.log_scale)),
-              "score": score(rig, est, mp, reg, data, stride, with_camera=True)}
+              "score": score(est, mp, reg, data, stride, with_camera=True)}
     red = ch.reduced_chain(est, mp, progress=True) if reduced or opts.chain == "reduced" else None
     if reduced:
-        staged["score_reduced"] = score_reduced(rig, est, red, mp, reg, data, staged["score"])
+        staged["score_reduced"] = score_reduced(est, red, mp, reg, data, staged["score"])
         res["reduced_train_s"] = red.train_s
     theta, hist = idf.joint_fit({"model": mp, "regressor": reg}, est, data, opts, key,
                                 checkpoint=checkpoint_path(out_dir, rig), red=red if opts.chain == "reduced" else None)
     mpj = theta["model"]
     joint = {"E": float(np.exp(mpj.log_E)), "scale": float(np.exp(mpj.log_scale)), "history": hist,
-             "score": score(rig, est, mpj, theta["regressor"], data, stride, with_camera=True)}
+             "score": score(est, mpj, theta["regressor"], data, stride, with_camera=True)}
     if reduced:
-        joint["score_reduced"] = score_reduced(rig, est, red, mpj, theta["regressor"], data, joint["score"])
+        joint["score_reduced"] = score_reduced(est, red, mpj, theta["regressor"], data, joint["score"])
     e_none = None
-    if rig == "finger":
-        e_none = idf.fit_E_sweeps(est, idf.prepare(data_dir / "finger_none"), dv.FINGER_MATERIAL["E"])["E"]
+    if "E" in data.device.material.identify:  # E on the no-effect recording: the apparent modulus' share
+        e_none = idf.fit_E_sweeps(est, idf.prepare(data_dir / f"{rig}_none"), data.device.material.E)["E"]
     return res, staged, joint, e_none
 
 

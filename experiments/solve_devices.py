@@ -1,13 +1,13 @@
-"""Main job for now: solve both devices under their nominal loads and write the results.
+"""Solve devices under their nominal loads (their device files' [nominal] tables) and write the results.
 
-    python -m experiments.solve_devices [--out results]
+    python -m experiments.solve_devices [--out results] [--devices strip finger my_robot.toml]
 
-Writes <out>/strip.vtu and <out>/finger.vtu (displacement and stress, for ParaView), a PNG
-of the deformed shapes (side view, x-z plane) and <out>/solve_devices.json with the tip
-displacements, Newton iterations and convergence flags. Nominal loads (DESIGN.md): the
-strip's tip force for ~20 % tip deflection; the finger at its nominal pressure (DESIGN.md's 1.8 kPa x
-devices.FINGER_PRESSURE_SCALE), alone and with
-5 N at mid-length.
+Writes <out>/<device>_<case>.vtu (displacement and stress, for ParaView), a PNG of the
+deformed shapes (side view, x-z plane) and <out>/solve_devices.json with the tip
+displacements, Newton iterations and convergence flags. A device with a chamber pressure is
+solved at its nominal pressure alone first. The shipped nominal loads (DESIGN.md): the
+strip's tip force for ~20 % tip deflection; the finger at 1.8 kPa x
+parametric.FINGER_PRESSURE_SCALE, alone and with 5 N at mid-length.
 """
 from __future__ import annotations
 
@@ -44,15 +44,18 @@ def _case(model, params, label):
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", default="results")
-    out = Path(ap.parse_args(argv).out)
+    ap.add_argument("--devices", nargs="+", default=["strip", "finger"], help="shipped ids or device files (.toml)")
+    args = ap.parse_args(argv)
+    out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     cases = []
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
-    for ax, (device, build) in zip(axes, [("strip", dv.strip_model), ("finger", dv.finger_model)]):
-        model = build()
-        params = dv.nominal_params(model, device)
+    fig, axes = plt.subplots(1, len(args.devices), figsize=(5.5 * len(args.devices), 4), squeeze=False)
+    for ax, dev in zip(axes[0], map(dv.load, args.devices)):
+        device = dev.id
+        model = dv.device_model(dev)
+        params = dv.nominal_params(model, dev)
         loads = [("nominal", params)]
-        if device == "finger":
+        if dev.has_pressure:  # the pressure alone first
             loads = [(f"{float(params.pressure) / 1e3:g} kPa", params._replace(forces=jnp.zeros_like(params.forces)))] + loads
         X = np.asarray(model.nodes)
         ax.scatter(1e3 * X[:, 0], 1e3 * X[:, 2], s=2, c="0.75", label="undeformed")

@@ -1,294 +1,431 @@
-"""The two devices of DESIGN.md: the flexible strip and the pneumatic soft finger.
+"""A device is data: one TOML description file next to its mesh, loaded into one `Device` value.
 
-Geometry is parametric (dimensions below, SI units, documented in meshes/README.md), written
-as STL surfaces into meshes/ and meshed from those STL files (fem_jax.mesh). Frames: x along
-the body from the clamped base (x = 0), z the bending direction, y the width. The strip is
-mounted with its bending plane (x-z) horizontal, so gravity, when switched on, acts along y
-by default.
+The format is documented in meshes/README.md; the strip and the finger ship as meshes/strip.toml
+and meshes/finger.toml (written by `python -m fem_jax.parametric` from their parametric
+geometry). A user's own soft robot needs a surface (STL, meshed here) or a tetrahedral mesh
+(gmsh .msh, .vtu/.vtk, read with meshio) and one such file, no code. Everything downstream --
+the model, the inverse problem, the reduced model's training, calibration's chain -- takes a
+`Device`; nothing branches on a device's name.
 
-Run `python -m fem_jax.devices` to rewrite the STL files in meshes/.
+Named sets are geometric selectors, so they hold for any mesh of the body: a node set is the
+nodes on a plane, in a box, or on a straight node line (ordered along it); the chamber is every
+enclosed cavity of the mesh; point sets (sensor points, markers) are coordinates [m].
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+import tomllib
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-import scipy.ndimage as ndi
+import scipy.sparse as sp
+from scipy.sparse.csgraph import connected_components
 
-from .mesh import Mesh, MeshError, boundary_faces, boxes_to_stl, face_centroids_normals, mesh_from_stl, with_sets
-from .inverse import make_spec
-from .model import Model, Pad, Params, build_model, make_params
+from .inverse import InverseSpec, make_spec
+from .materials import MATERIAL_ALIASES, MATERIALS
+from .mesh import Mesh, MeshError, boundary_faces, mesh_from_stl, read_tet_mesh, with_sets
+from .model import FaceLoad, Model, Pad, Params, build_model, make_params
 
-MESH_DIR = Path(__file__).resolve().parent.parent / "meshes"
+SHIPPED_DIR = Path(__file__).resolve().parent.parent / "meshes"
+FORMAT_VERSION = 1
+AXES = {"x": 0, "y": 1, "z": 2}
+READOUT_KINDS = ("angles", "positions")
+CONTACT_MODES = ("all", "one")
+REGRESSORS = ("mlp", "cnn_window")  # calibration.regressors: per-frame MLP, or a CNN over recent frames
+SET_TOL = 1e-9  # [m] a node lies on a selector's plane or line within this distance
 
 
-@dataclass(frozen=True)
-class StripGeometry:
-    """Printed TPU 95A strip with a sensor slit (the slit and the sensor's own stiffness are
-    neglected: the sensor lies on the neutral mid-plane). Lengths [m]."""
-
-    length: float = 0.120
-    width: float = 0.010
-    thickness: float = 0.002
-    sensor_length: float = 0.080
-    n_sensor_points: int = 8
-    n_markers: int = 11
-    n_pads: int = 6
-    pad_radius: float = 0.002
+class DeviceError(ValueError):
+    """A device description that cannot be used; the message names the file and the field."""
 
 
 @dataclass(frozen=True)
-class FingerGeometry:
-    """Pneumatic finger: a closed box with one thin-walled chamber over a solid base layer; the
-    steel constraint layer lies on the base's bottom face (z = 0), the sensor along it.
-    Pressure stretches the chamber's roof and side walls while the layer keeps the bottom at
-    its length, so the finger curls towards its base side (-z); the arm pushes the bottom face
-    along +z. Lengths [m].
+class Material:
+    """law: a name of materials.MATERIALS (SOFA's "small"/"large" accepted); E [Pa], nu [-],
+    density [kg/m^3]; identify: which of ("E", "scale") calibration fits."""
 
-    Sizing (meshes/README.md): the cross-section is chosen so 5 N at mid-length bends the
-    finger by ~10 mm at the tip (a stiff, Festo-like finger, as the paper says). Any finger
-    stiff enough for that moves < 1 mm at 1.8 kPa, because the pressure moment p A_c h_c is
-    ~2 % of the contact moment (and a thin wall's hoop stress shortens it by Poisson
-    contraction); so DESIGN.md's pressures are multiplied by FINGER_PRESSURE_SCALE.
-    """
-
-    length: float = 0.085
-    width: float = 0.020
-    height: float = 0.024
-    base_thickness: float = 0.003
-    side_wall: float = 0.0012
-    roof: float = 0.0012
-    end_wall: float = 0.002
-    sensor_length: float = 0.080
-    n_sensor_points: int = 8
-    # penalty axial stiffness of the layer [N]: a real 0.2 x 8 mm steel strip has EA = 3.2e5 N,
-    # which conditions Newton badly for nothing; 2e4 N keeps the length error T / EA under
-    # 0.1 % for layer tensions up to 20 N (reported by the main job and tested)
-    layer_EA: float = 2e4
-    pad_radius: float = 0.003
-    pad_positions: tuple = (0.020, 0.0425, 0.065, 0.080)
+    law: str
+    E: float
+    nu: float
+    density: float
+    identify: tuple = ("E", "scale")
 
 
-# default meshes [m] (largest cell per axis; the strip's grid graded from STRIP_MIN_CELL at the
-# clamp): measured discretisation errors in README and meshes/README.md
-STRIP_MAX_CELL = (0.006, 0.010, 0.002)
-STRIP_MIN_CELL = 0.001
-FINGER_MAX_CELL = (0.010, 0.009, 0.0105)
-FINGER_MIN_CELL = None
+@dataclass(frozen=True, eq=False)  # hashed by identity: a static argument of jitted functions
+class Device:
+    """One device, as its description file says (SI units; see meshes/README.md).
 
-STRIP_MATERIAL = dict(E=30e6, nu=0.45, density=1200.0)   # TPU 95A, anchors.md range 24-247 MPa
-FINGER_MATERIAL = dict(E=1.37e6, nu=0.45, density=1100.0)  # the paper's identified E
-# DESIGN.md's finger pressures (0-1.8 kPa; sweeps 0-2 kPa; 1.5 and 1.2 kPa) times this factor
-# [-]: at 1.8 kPa a finger stiff enough to take 5 N at mid-length moves its tip < 0.3 mm,
-# marker-noise level (meshes/README.md); at 18 kPa the default finger moves it ~3 mm
-FINGER_PRESSURE_SCALE = 10.0
-FINGER_NOMINAL_PRESSURE = 1.8e3 * FINGER_PRESSURE_SCALE  # [Pa]
+    mesh: {"surface": Path} (an STL meshed by the voxel mesher with element, max_cell (3,) [m],
+    min_cell [m] or None, grade_at per-axis coordinates or None) or {"file": Path, "units": m per
+    file unit} (a tetrahedral mesh). node_sets / face_sets: name -> selector dict; point_sets:
+    name -> (k, 3) [m]; pads: contact pads in Params.forces order; layer_EA [N]: the constraint
+    layer's axial stiffness (0: none); a pad is a model.Pad (centre, normal, radius) or, given
+    `face = {axis, at}` and `direction`, a model.FaceLoad (a uniform traction on that face).
+    pressure_range (lo, hi) [Pa] or None: the chamber pressure, a known (measured) actuation. contact_pads: the pads the estimator solves for; contact "all"
+    (every one each frame) or "one" (one contact per frame at a known pad, any of them);
+    force_range (lo, hi) [N] per pad. readout: the sensor's point set, its shape-vector kind
+    ("angles" [rad] in the x-z plane or "positions" [m]) and RMS noise per component, the
+    regulariser eps, calibration's regressor (REGRESSORS). nominal: the design load case ("pressure" [Pa], "forces" pad -> [N]).
+    reduced: keyword arguments of reduced.build_reduced for its training."""
+
+    id: str
+    path: Path
+    mesh: dict
+    material: Material
+    node_sets: dict
+    face_sets: dict
+    point_sets: dict
+    pads: tuple
+    layer_EA: float
+    pressure_range: tuple | None
+    contact_pads: tuple
+    contact: str
+    force_range: tuple
+    readout: dict
+    nominal: dict
+    reduced: dict = field(default_factory=dict)
+
+    @property
+    def pad_names(self) -> tuple:
+        return tuple(p.name for p in self.pads)
+
+    @property
+    def has_pressure(self) -> bool:
+        return self.pressure_range is not None
+
+    def pad_position(self, name: str) -> np.ndarray:
+        """The pad's centre (3,) [m] (a face load has none: DeviceError)."""
+        pad = self.pads[self.pad_names.index(name)]
+        if isinstance(pad, FaceLoad):
+            raise DeviceError(f"{self.path}: pad {name!r} is a face load, not a contact point")
+        return np.asarray(pad.centre, float)
 
 
-# ---------------------------------------------------------------- STL writers
+# ---------------------------------------------------------------- reading
 
 
-def write_strip_stl(g: StripGeometry = StripGeometry(), path: Path | None = None) -> Path:
-    path = Path(path or MESH_DIR / "strip.stl")
-    boxes_to_stl([0, g.length], [0, g.width], [0, g.thickness], np.ones((1, 1, 1), bool), path)
-    return path
+def _get(table: dict, key: str, where: str, kind=None, default=...):
+    if key not in table:
+        if default is ...:
+            raise DeviceError(f"{where}: missing field {key!r}")
+        return default
+    value = table[key]
+    if kind is not None and not isinstance(value, kind):
+        raise DeviceError(f"{where}.{key}: expected {kind.__name__ if isinstance(kind, type) else kind}, "
+                          f"got {value!r}")
+    return value
 
 
-def _finger_occupancy(g: FingerGeometry):
-    xs = np.array([0, g.end_wall, g.length - g.end_wall, g.length])
-    ys = np.array([0, g.side_wall, g.width - g.side_wall, g.width])
-    zs = np.array([0, g.base_thickness, g.height - g.roof, g.height])
-    solid = np.ones((3, 3, 3), bool)
-    solid[1, 1, 1] = False  # the chamber
-    return xs, ys, zs, solid
+def _vector(value, n, where: str) -> np.ndarray:
+    try:
+        v = np.asarray(value, float)
+    except (TypeError, ValueError):
+        raise DeviceError(f"{where}: not a list of numbers: {value!r}") from None
+    if v.shape != (n,) or not np.all(np.isfinite(v)):
+        raise DeviceError(f"{where}: expected {n} finite numbers, got {value!r}")
+    return v
 
 
-def write_finger_stl(g: FingerGeometry = FingerGeometry(), path: Path | None = None) -> Path:
-    path = Path(path or MESH_DIR / "finger.stl")
-    xs, ys, zs, solid = _finger_occupancy(g)
-    boxes_to_stl(xs, ys, zs, solid, path)
-    return path
+def _points(value, where: str) -> np.ndarray:
+    try:
+        p = np.asarray(value, float)
+    except (TypeError, ValueError):
+        raise DeviceError(f"{where}: not a list of [x, y, z] points: {value!r}") from None
+    if p.ndim != 2 or p.shape[1] != 3 or len(p) == 0 or not np.all(np.isfinite(p)):
+        raise DeviceError(f"{where}: expected a non-empty list of [x, y, z] points [m], got shape {p.shape}")
+    return p
 
 
-# ---------------------------------------------------------------- named sets
+def _range(value, where: str) -> tuple:
+    lo, hi = _vector(value, 2, where)
+    if lo > hi:
+        raise DeviceError(f"{where}: lower bound {lo:g} exceeds upper bound {hi:g}")
+    return float(lo), float(hi)
 
 
-def _nodes_on(mesh: Mesh, axis: int, value: float, tol: float = 1e-9) -> np.ndarray:
-    return np.flatnonzero(np.abs(mesh.nodes[:, axis] - value) < tol)
+def resolve(device: str | Path) -> Path:
+    """A device id of a shipped device ("strip", "finger") or a description file's path."""
+    p = Path(device)
+    if p.suffix == ".toml":
+        return p
+    shipped = SHIPPED_DIR / f"{device}.toml"
+    if not shipped.exists():
+        known = sorted(q.stem for q in SHIPPED_DIR.glob("*.toml"))
+        raise DeviceError(f"unknown device {str(device)!r}: neither a .toml file nor a shipped device {known}")
+    return shipped
 
 
-def _chamber_faces(mesh: Mesh, lines, solid) -> np.ndarray:
-    """Boundary faces bordering an enclosed void (a void component of the grid that does not
-    touch the bounding box), oriented with normals out of the cavity."""
-    labels, n = ndi.label(~solid)
-    outside = set(np.unique(np.concatenate([labels[0].ravel(), labels[-1].ravel(), labels[:, 0].ravel(),
-                                            labels[:, -1].ravel(), labels[:, :, 0].ravel(),
-                                            labels[:, :, -1].ravel()])))
-    cavity = np.isin(labels, [k for k in range(1, n + 1) if k not in outside])
+def load(device: str | Path) -> Device:
+    """Read and check a device description (a shipped id or a .toml path); DeviceError naming
+    the file and the field of the first problem."""
+    path = resolve(device)
+    if not path.exists():
+        raise DeviceError(f"{path}: device file not found")
+    try:
+        doc = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as err:
+        raise DeviceError(f"{path}: not valid TOML: {err}") from None
+    w = str(path)
+    version = _get(doc, "format", w, int)
+    if version != FORMAT_VERSION:
+        raise DeviceError(f"{w}.format: version {version} is not supported (this fem_jax reads {FORMAT_VERSION})")
+    dev_id = _get(doc, "id", w, str)
+
+    m = _get(doc, "mesh", w, dict)
+    if ("surface" in m) == ("file" in m):
+        raise DeviceError(f"{w}.mesh: give exactly one of 'surface' (an STL to mesh) or 'file' (a tetrahedral mesh)")
+    if "surface" in m:
+        mesh = dict(surface=path.parent / _get(m, "surface", f"{w}.mesh", str),
+                    element=_get(m, "element", f"{w}.mesh", str, "TET10"),
+                    max_cell=tuple(_vector(_get(m, "max_cell", f"{w}.mesh"), 3, f"{w}.mesh.max_cell")),
+                    min_cell=_get(m, "min_cell", f"{w}.mesh", (int, float), None),
+                    grade_at=(None if "grade_at" not in m else
+                              tuple(tuple(float(x) for x in a) for a in _get(m, "grade_at", f"{w}.mesh", list))))
+        if np.any(np.asarray(mesh["max_cell"]) <= 0):
+            raise DeviceError(f"{w}.mesh.max_cell: cell sizes must be positive [m], got {mesh['max_cell']}")
+    else:
+        units = _get(m, "units", f"{w}.mesh", str)
+        scale = {"m": 1.0, "mm": 1e-3}.get(units)
+        if scale is None:
+            raise DeviceError(f"{w}.mesh.units: {units!r}; 'm' or 'mm'")
+        mesh = dict(file=path.parent / _get(m, "file", f"{w}.mesh", str), units=scale)
+
+    mt = _get(doc, "material", w, dict)
+    law = MATERIAL_ALIASES.get(_get(mt, "law", f"{w}.material", str), mt["law"])
+    if law not in MATERIALS:
+        raise DeviceError(f"{w}.material.law: {mt['law']!r} is not a material law; one of {MATERIALS} or SOFA's "
+                          f"{tuple(MATERIAL_ALIASES)}")
+    material = Material(law, float(_get(mt, "E", f"{w}.material", (int, float))),
+                        float(_get(mt, "nu", f"{w}.material", (int, float))),
+                        float(_get(mt, "density", f"{w}.material", (int, float))),
+                        tuple(_get(mt, "identify", f"{w}.material", list, ["E", "scale"])))
+    if not (material.E > 0 and -1 < material.nu < 0.5 and material.density > 0):
+        raise DeviceError(f"{w}.material: need E > 0 [Pa], -1 < nu < 0.5, density > 0 [kg/m^3]; got "
+                          f"E={material.E:g}, nu={material.nu:g}, density={material.density:g}")
+    if set(material.identify) - {"E", "scale"}:
+        raise DeviceError(f"{w}.material.identify: {material.identify}; only 'E' and 'scale' are identifiable")
+
+    node_sets = dict(_get(doc, "node_sets", w, dict))
+    if "clamped" not in node_sets:
+        raise DeviceError(f"{w}.node_sets: a 'clamped' set is required (no rigid-body motion)")
+    for name, sel in node_sets.items():
+        _check_node_selector(sel, f"{w}.node_sets.{name}")
+    face_sets = dict(_get(doc, "face_sets", w, dict, {}))
+    for name, sel in face_sets.items():
+        if sel != {"cavity": "all"}:
+            raise DeviceError(f"{w}.face_sets.{name}: only {{cavity = \"all\"}} (every enclosed cavity) is supported")
+    point_sets = {k: _points(v, f"{w}.point_sets.{k}") for k, v in _get(doc, "point_sets", w, dict).items()}
+
+    pads = []
+    for k, pd in enumerate(_get(doc, "pads", w, list, [])):
+        pw = f"{w}.pads[{k}]"
+        name = _get(pd, "name", pw, str)
+        if "face" in pd:  # a uniform traction on a face: { axis, at }, its resultant along `direction`
+            face = _get(pd, "face", pw, dict)
+            axis = _get(face, "axis", pw + ".face", str)
+            if axis not in AXES:
+                raise DeviceError(f"{pw}.face.axis: one of {tuple(AXES)}")
+            direction = _vector(_get(pd, "direction", pw), 3, pw + ".direction")
+            if not np.linalg.norm(direction) > 0:
+                raise DeviceError(f"{pw}.direction: a non-zero vector")
+            pads.append(FaceLoad(name, AXES[axis], float(_get(face, "at", pw + ".face", (int, float))),
+                                 tuple(direction)))
+        else:
+            pads.append(Pad(name, tuple(_vector(_get(pd, "centre", pw), 3, pw + ".centre")),
+                            tuple(_vector(_get(pd, "normal", pw), 3, pw + ".normal")),
+                            float(_get(pd, "radius", pw, (int, float)))))
+    names = [p.name for p in pads]
+    if len(set(names)) != len(names):
+        raise DeviceError(f"{w}.pads: pad names repeat: {names}")
+
+    layer = _get(doc, "constraint_layer", w, dict, {})
+    layer_EA = float(_get(layer, "EA", f"{w}.constraint_layer", (int, float), 0.0))
+    if layer_EA > 0 and "constraint_layer" not in node_sets:
+        raise DeviceError(f"{w}.constraint_layer: EA given but no node set 'constraint_layer'")
+
+    act = _get(doc, "actuators", w, dict)
+    pressure_range = None
+    if "pressure" in act:
+        pressure_range = _range(_get(act["pressure"], "range", f"{w}.actuators.pressure"), f"{w}.actuators.pressure.range")
+        if "chamber" not in face_sets:
+            raise DeviceError(f"{w}.actuators.pressure: a pressure needs a face set 'chamber'")
+    c = _get(act, "contact", f"{w}.actuators", dict)
+    contact_pads = tuple(_get(c, "pads", f"{w}.actuators.contact", list))
+    unknown = [p for p in contact_pads if p not in names]
+    if unknown or not contact_pads:
+        raise DeviceError(f"{w}.actuators.contact.pads: {unknown or 'empty'} not among the pads {names}")
+    contact = _get(c, "per_frame", f"{w}.actuators.contact", str)
+    if contact not in CONTACT_MODES:
+        raise DeviceError(f"{w}.actuators.contact.per_frame: {contact!r}; one of {CONTACT_MODES}")
+    force_range = _range(_get(c, "range", f"{w}.actuators.contact"), f"{w}.actuators.contact.range")
+
+    r = _get(doc, "readout", w, dict)
+    readout = dict(set=_get(r, "set", f"{w}.readout", str), kind=_get(r, "kind", f"{w}.readout", str),
+                   noise=float(_get(r, "noise", f"{w}.readout", (int, float))),
+                   eps=float(_get(r, "eps", f"{w}.readout", (int, float), 1e-6)),
+                   regressor=_get(r, "regressor", f"{w}.readout", str, "mlp"))
+    if readout["regressor"] not in REGRESSORS:
+        raise DeviceError(f"{w}.readout.regressor: {readout['regressor']!r}; one of {REGRESSORS}")
+    if readout["set"] not in point_sets:
+        raise DeviceError(f"{w}.readout.set: {readout['set']!r} is not a point set {sorted(point_sets)}")
+    if readout["kind"] not in READOUT_KINDS:
+        raise DeviceError(f"{w}.readout.kind: {readout['kind']!r}; one of {READOUT_KINDS}")
+    if not readout["noise"] > 0:
+        raise DeviceError(f"{w}.readout.noise: must be a positive RMS [rad or m], got {readout['noise']:g}")
+    if "markers" not in point_sets:
+        raise DeviceError(f"{w}.point_sets: a 'markers' set is required (what the camera sees)")
+
+    nm = _get(doc, "nominal", w, dict, {})
+    forces = dict(_get(nm, "forces", f"{w}.nominal", dict, {}))
+    bad = [k for k in forces if k not in names]
+    if bad:
+        raise DeviceError(f"{w}.nominal.forces: {bad} not among the pads {names}")
+    nominal = dict(pressure=float(_get(nm, "pressure", f"{w}.nominal", (int, float), 0.0)),
+                   forces={k: float(v) for k, v in forces.items()})
+    reduced = dict(_get(doc, "reduced", w, dict, {}))
+    unknown = set(reduced) - {"n_samples", "pod_tol", "ecsw_tol", "fraction"}
+    if unknown:
+        raise DeviceError(f"{w}.reduced: unknown option(s) {sorted(unknown)}")
+    return Device(dev_id, path, mesh, material, node_sets, face_sets, point_sets, tuple(pads), layer_EA,
+                  pressure_range, contact_pads, contact, force_range, readout, nominal, reduced)
+
+
+def _check_node_selector(sel, where: str) -> None:
+    if not isinstance(sel, dict) or len(sel) != 1:
+        raise DeviceError(f"{where}: one selector expected (plane, box or line), got {sel!r}")
+    kind, arg = next(iter(sel.items()))
+    if kind == "plane":
+        if _get(arg, "axis", where + ".plane", str) not in AXES:
+            raise DeviceError(f"{where}.plane.axis: one of {tuple(AXES)}")
+        _get(arg, "at", where + ".plane", (int, float))
+    elif kind == "box":
+        _vector(_get(arg, "lo", where + ".box"), 3, where + ".box.lo")
+        _vector(_get(arg, "hi", where + ".box"), 3, where + ".box.hi")
+    elif kind == "line":
+        if _get(arg, "along", where + ".line", str) not in AXES:
+            raise DeviceError(f"{where}.line.along: one of {tuple(AXES)}")
+        _vector(_get(arg, "through", where + ".line"), 3, where + ".line.through")
+    else:
+        raise DeviceError(f"{where}: unknown selector {kind!r} (plane, box or line)")
+
+
+# ---------------------------------------------------------------- selectors on a mesh
+
+
+def select_nodes(mesh: Mesh, sel: dict, where: str) -> np.ndarray:
+    """Node indices of a selector: plane {axis, at} (nodes on it), box {lo, hi} (inside it, edges
+    included), line {along, through} (nodes on the straight line through a point along an axis,
+    ordered along it). MeshError naming the set when it selects nothing."""
+    kind, arg = next(iter(sel.items()))
+    X = mesh.nodes
+    if kind == "plane":
+        idx = np.flatnonzero(np.abs(X[:, AXES[arg["axis"]]] - arg["at"]) < SET_TOL)
+    elif kind == "box":
+        lo, hi = np.asarray(arg["lo"], float), np.asarray(arg["hi"], float)
+        idx = np.flatnonzero(np.all((X >= lo - SET_TOL) & (X <= hi + SET_TOL), axis=1))
+    else:
+        a = AXES[arg["along"]]
+        others = [b for b in range(3) if b != a]
+        p = np.asarray(arg["through"], float)
+        dist = np.linalg.norm(X[:, others] - p[others], axis=1)
+        idx = np.flatnonzero(dist < SET_TOL)
+        if idx.size < 2:
+            near = X[np.argmin(dist), others]
+            raise MeshError(f"{where}: no node line along {arg['along']} through {p.tolist()} m "
+                            f"(nearest node at {dict(zip([k for k in AXES if AXES[k] != a], near.round(6).tolist()))})")
+        idx = idx[np.argsort(X[idx, a], kind="stable")]
+    if idx.size == 0:
+        raise MeshError(f"{where}: selector {sel} selects no node of mesh {mesh.name!r}")
+    return idx
+
+
+def cavity_faces(mesh: Mesh) -> np.ndarray:
+    """Boundary faces (k, 3 or 6) of every enclosed cavity (every boundary surface but the
+    outer one, which holds the node of least x), oriented with normals out of the cavity."""
     faces = boundary_faces(mesh)
-    cen, nrm, _ = face_centroids_normals(mesh.nodes, faces)
-    probe = cen + 1e-7 * nrm  # just across the face, inside the neighbouring cell
-    idx = [np.clip(np.searchsorted(l, probe[:, a]) - 1, 0, len(l) - 2) for a, l in enumerate(lines)]
-    inside_box = np.all([(probe[:, a] > l[0]) & (probe[:, a] < l[-1]) for a, l in enumerate(lines)], axis=0)
-    on_cavity = inside_box & cavity[idx[0], idx[1], idx[2]]
-    return faces[on_cavity][:, [0, 2, 1, 5, 4, 3]]  # flip: normals out of the cavity
+    tri = faces[:, :3]
+    rows = np.repeat(np.arange(len(faces)), 3)
+    A = sp.coo_matrix((np.ones(rows.size), (rows, tri.ravel())), shape=(len(faces), mesh.n_nodes)).tocsr()
+    _, label = connected_components(A @ A.T, directed=False)  # faces sharing a node
+    outer = label[np.flatnonzero((tri == np.argmin(mesh.nodes[:, 0])).any(axis=1))[0]]
+    cav = faces[label != outer]
+    return cav[:, [0, 2, 1, 5, 4, 3]] if cav.shape[1] == 6 else cav[:, [0, 2, 1]]
 
 
-def strip_mesh(max_cell=STRIP_MAX_CELL, element="TET10", g: StripGeometry = StripGeometry(),
-               stl: Path | None = None, min_cell: float | None = STRIP_MIN_CELL) -> Mesh:
-    """Mesh the strip STL (written if absent) with named sets: clamped (x = 0), sensor points on
-    the mid-plane (orientation effectors), markers on the narrow side y = 0 (first 8 over the
-    sensor, last at the tip). min_cell [m]: cells along x grow from this size at the clamp, where
-    the clamped edge's stress singularity sits (None: uniform)."""
-    stl = Path(stl or MESH_DIR / "strip.stl")
-    if not stl.exists():
-        write_strip_stl(g, stl)
-    mesh, _, _ = mesh_from_stl(stl, max_cell, element, name="strip", min_cell=min_cell,
-                               grade_at=((0.0,), (), ()))
-    xs = g.sensor_length * np.arange(1, g.n_sensor_points + 1) / g.n_sensor_points
-    sensor = np.stack([xs, np.full_like(xs, g.width / 2), np.full_like(xs, g.thickness / 2)], 1)
-    n_cov = g.n_sensor_points
-    xm = np.concatenate([xs, np.linspace(g.sensor_length, g.length, g.n_markers - n_cov + 1)[1:]])
-    markers = np.stack([xm, np.zeros_like(xm), np.full_like(xm, g.thickness / 2)], 1)
-    return with_sets(mesh, node_sets={"clamped": _nodes_on(mesh, 0, 0.0)},
-                     point_sets={"sensor": sensor, "markers": markers, "tip": markers[-1:]})
+# ---------------------------------------------------------------- building
 
 
-def strip_pads(g: StripGeometry = StripGeometry()) -> tuple:
-    """The paper's six uniformly spaced forces, as pads on the top face pushing along -z."""
-    xs = g.length * np.arange(1, g.n_pads + 1) / g.n_pads - g.pad_radius
-    return tuple(Pad(f"f{k}", (x, g.width / 2, g.thickness), (0.0, 0.0, 1.0), g.pad_radius)
-                 for k, x in enumerate(xs))
+def device_mesh(dev: Device, max_cell=None, min_cell=..., grade_at=..., element=None) -> Mesh:
+    """The device's mesh with its named sets. For a surface device, max_cell / min_cell /
+    grade_at / element override the file's (a finer mesh of the same body)."""
+    m = dev.mesh
+    if "surface" in m:
+        mesh, _, _ = mesh_from_stl(m["surface"], tuple(max_cell or m["max_cell"]), element or m["element"],
+                                   name=dev.id, min_cell=m["min_cell"] if min_cell is ... else min_cell,
+                                   grade_at=m["grade_at"] if grade_at is ... else grade_at)
+    else:
+        if max_cell is not None or element is not None:
+            raise DeviceError(f"{dev.path}: a device with a mesh file has no mesh options to override")
+        mesh = read_tet_mesh(m["file"], m["units"], name=dev.id)
+    where = lambda kind, name: f"{dev.path}: {kind} {name!r}"
+    node_sets = {k: select_nodes(mesh, s, where("node set", k)) for k, s in dev.node_sets.items()}
+    face_sets = {}
+    for k in dev.face_sets:
+        faces = cavity_faces(mesh)
+        if len(faces) == 0:
+            raise MeshError(f"{where('face set', k)}: the mesh has no enclosed cavity")
+        face_sets[k] = faces
+    return with_sets(mesh, node_sets=node_sets, face_sets=face_sets, point_sets=dict(dev.point_sets))
 
 
-def finger_mesh(max_cell=FINGER_MAX_CELL, element="TET10", g: FingerGeometry = FingerGeometry(),
-                stl: Path | None = None, min_cell: float | None = FINGER_MIN_CELL, grade_at: tuple | None = None) -> Mesh:
-    """Mesh the finger STL with named sets: clamped (x = 0), chamber faces, the constraint
-    layer (bottom nodes on the mid-width line, ordered along x), sensor points on it,
-    markers on the side y = 0 at mid-base height (last at the tip)."""
-    stl = Path(stl or MESH_DIR / "finger.stl")
-    if not stl.exists():
-        write_finger_stl(g, stl)
-    mesh, lines, solid = mesh_from_stl(stl, max_cell, element, name="finger", min_cell=min_cell, grade_at=grade_at)
-    bottom = _nodes_on(mesh, 2, 0.0)
-    y_line = mesh.nodes[bottom, 1][np.argmin(np.abs(mesh.nodes[bottom, 1] - g.width / 2))]
-    layer = bottom[np.abs(mesh.nodes[bottom, 1] - y_line) < 1e-9]
-    layer = layer[np.argsort(mesh.nodes[layer, 0])]
-    if layer.size < 2:
-        raise MeshError("finger mesh: no node line for the constraint layer")
-    xs = g.sensor_length * np.arange(1, g.n_sensor_points + 1) / g.n_sensor_points
-    sensor = np.stack([xs, np.full_like(xs, y_line), np.zeros_like(xs)], 1)
-    xm = np.concatenate([xs, [g.length]])
-    markers = np.stack([xm, np.zeros_like(xm), np.full_like(xm, g.base_thickness / 2)], 1)
-    chamber = _chamber_faces(mesh, lines, solid)
-    return with_sets(mesh, node_sets={"clamped": _nodes_on(mesh, 0, 0.0), "constraint_layer": layer},
-                     face_sets={"chamber": chamber},
-                     point_sets={"sensor": sensor, "markers": markers, "tip": markers[-1:]})
+def device_model(dev: Device, material=None, **mesh_options) -> Model:
+    """The device's Model: its mesh (mesh_options: see device_mesh), material law (or the given
+    law, e.g. a MaterialLaw object), pads and constraint layer."""
+    return build_model(device_mesh(dev, **mesh_options), material or dev.material.law, pads=dev.pads,
+                       constraint_EA=dev.layer_EA)
 
 
-def finger_pads(g: FingerGeometry = FingerGeometry()) -> tuple:
-    """Contact pads on the bottom (constraint-layer) face where the arm pushes along +z."""
-    return tuple(Pad(f"x{int(round(x * 1e3))}mm", (x, g.width / 2, 0.0), (0.0, 0.0, -1.0), g.pad_radius)
-                 for x in g.pad_positions)
+def device_params(model: Model, dev: Device, E=None, scale=1.0, pressure=0.0, forces=None, gravity=(0.0, 0.0, 0.0)) -> Params:
+    """Params with the device's material (E overridable [Pa]) and the given loads."""
+    m = dev.material
+    return make_params(model, E=m.E if E is None else E, nu=m.nu, scale=scale, pressure=pressure, forces=forces,
+                       gravity=gravity, density=m.density)
 
 
-def strip_model(material="neo_hookean", max_cell=STRIP_MAX_CELL, element="TET10",
-                g: StripGeometry = StripGeometry(), min_cell: float | None = STRIP_MIN_CELL) -> Model:
-    """min_cell [m]: grading at the clamp (see strip_mesh; None: uniform)."""
-    return build_model(strip_mesh(max_cell, element, g, min_cell=min_cell), material, pads=strip_pads(g))
+def nominal_params(model: Model, dev: Device) -> Params:
+    """Params of the device's nominal load case (its file's [nominal] table)."""
+    f = np.zeros(len(model.static.pad_names))
+    for name, v in dev.nominal["forces"].items():
+        f[model.static.pad_names.index(name)] = v
+    return device_params(model, dev, pressure=dev.nominal["pressure"], forces=f)
 
 
-def finger_model(material="neo_hookean", max_cell=FINGER_MAX_CELL, element="TET10",
-                 g: FingerGeometry = FingerGeometry(), min_cell: float | None = FINGER_MIN_CELL,
-                 grade_at: tuple | None = None) -> Model:
-    """min_cell [m]: grade the grid from this size (None: uniform, the default); grade_at: per
-    axis the coordinates [m] to grade towards (None: every wall). meshes/README.md has the
-    accuracy of each."""
-    return build_model(finger_mesh(max_cell, element, g, min_cell=min_cell, grade_at=grade_at), material,
-                       pads=finger_pads(g), constraint_EA=g.layer_EA)
+def nominal_pad(dev: Device) -> str:
+    """The contact pad of the nominal load case (the largest nominal force), else the first."""
+    f = {k: v for k, v in dev.nominal["forces"].items() if k in dev.contact_pads}
+    return max(f, key=lambda k: abs(f[k])) if f else dev.contact_pads[0]
 
 
-def strip_nominal_force(g: StripGeometry = StripGeometry(), E=STRIP_MATERIAL["E"], deflection=0.2) -> float:
-    """Tip force [N] that deflects a linear Euler-Bernoulli strip by `deflection` x length."""
-    I = g.width * g.thickness ** 3 / 12
-    return 3 * E * I * deflection * g.length / g.length ** 3
+def device_spec(model: Model, dev: Device, params: Params, pads: tuple | str | None = None, **kw) -> InverseSpec:
+    """The device's inverse problem: the known chamber pressure (when it has one) and the unknown
+    contact forces within force_range, from its readout. pads: the unknown pads (default: every
+    contact pad for contact "all"; the nominal load's pad for contact "one", whose estimator
+    re-points that pad per frame). kw: InverseSpec options (qp, newton, ...)."""
+    if pads is None:
+        pads = dev.contact_pads if dev.contact == "all" else (nominal_pad(dev),)
+    pads = (pads,) if isinstance(pads, str) else tuple(pads)
+    pressure = ("pressure",) if dev.has_pressure else ()
+    lo, hi = dev.force_range
+    p_lo, p_hi = dev.pressure_range or (0.0, 0.0)
+    r = dev.readout
+    kw.setdefault("noise", r["noise"])
+    kw.setdefault("eps", r["eps"])
+    return make_spec(model, params, pressure + pads, (True,) * len(pressure) + (False,) * len(pads),
+                     (p_lo,) * len(pressure) + (lo,) * len(pads), (p_hi,) * len(pressure) + (hi,) * len(pads),
+                     r["set"], r["kind"], **kw)
 
 
-def nominal_params(model: Model, device: str) -> Params:
-    """DESIGN.md's nominal loads: strip, a tip force for ~20 % tip deflection (linear beam
-    estimate, on the last pad); finger, 1.8 kPa (x FINGER_PRESSURE_SCALE) plus 5 N at mid-length."""
-    if device == "strip":
-        f = np.zeros(len(model.static.pad_names))
-        f[-1] = strip_nominal_force()
-        return make_params(model, forces=f, **STRIP_MATERIAL)
-    if device == "finger":
-        f = np.zeros(len(model.static.pad_names))
-        f[model.static.pad_names.index("x42mm")] = 5.0
-        return make_params(model, pressure=FINGER_NOMINAL_PRESSURE, forces=f, **FINGER_MATERIAL)
-    raise ValueError(f"unknown device {device!r}; 'strip' or 'finger'")
+def reduced_training(dev: Device) -> dict:
+    """Keyword arguments of reduced.build_reduced for the device (its file's [reduced] table)."""
+    return dict(dev.reduced)
 
-
-if __name__ == "__main__":
-    print(write_strip_stl(), write_finger_stl())
-
-
-# ---------------------------------------------------------------- inverse-problem defaults
-
-FINGER_MAX_FORCE = 8.0  # [N] bound on the arm's contact force (protocol peak 5 N)
-FINGER_MAX_PRESSURE = 2.2e3 * FINGER_PRESSURE_SCALE  # [Pa] above the 0-2 kPa sweeps (x scale)
-
-
-# The readouts' RMS noise per component, which decides when a converged estimate is a poor fit
-# (inverse.Status.POOR_FIT at 5x): the estimator's per-frame residual RMS with camera-derived
-# targets on the bundled test sessions is 0.3-0.65 mm (finger positions) and 3-7 mrad (strip
-# angles), model error included; these round it up. Calibration may replace them by
-# inverse.residual_noise of its own residuals.
-FINGER_READOUT_NOISE = 0.5e-3  # [m]
-STRIP_READOUT_NOISE = 0.01  # [rad]
-
-
-def finger_spec(model: Model, params: Params, pad: str = "x42mm", eps: float = 1e-8, **kw):
-    """The finger's inverse problem: known chamber pressure (an equality each frame) and the
-    unknown contact force at the known pad, 0..FINGER_MAX_FORCE, from the sensor points'
-    bending-plane positions."""
-    kw.setdefault("noise", FINGER_READOUT_NOISE)
-    return make_spec(model, params, ("pressure", pad), (True, False), (0.0, 0.0),
-                     (FINGER_MAX_PRESSURE, FINGER_MAX_FORCE), "sensor", "positions", eps=eps, **kw)
-
-
-# Identifiability (README): with the sensor over 0-80 mm, forces at 78, 98 and 118 mm all bend
-# the sensed part with moments linear along it, so one combination of the three (weights
-# 0.30, -0.80, 0.52) is invisible: the column-normalised W0 of the paper's six pads has singular
-# values 2.4, 0.31, 0.081, 0.025, 0.0065, 2.4e-5 (condition 1e5). Dropping the pad at 98 mm
-# leaves five that the sensor tells apart (condition 342); the six stay available.
-STRIP_WELL_POSED_PADS = ("f0", "f1", "f2", "f3", "f5")
-
-
-def strip_spec(model: Model, params: Params, pads: tuple | None = None, f_max: float = 1.0,
-               eps: float = 1e-6, **kw):
-    """The strip's inverse problem: unknown pad forces, each within +-f_max [N], from the sensor
-    points' tangent angles. pads: default STRIP_WELL_POSED_PADS (18, 38, 58, 78, 118 mm); pass
-    the six of strip_pads() for the paper's set (rank-deficient: the regulariser splits the
-    invisible combination)."""
-    pads = tuple(pads or STRIP_WELL_POSED_PADS)
-    n = len(pads)
-    kw.setdefault("noise", STRIP_READOUT_NOISE)
-    return make_spec(model, params, pads, (False,) * n, (-f_max,) * n, (f_max,) * n, "sensor", "angles",
-                     eps=eps, **kw)
-
-
-# ---------------------------------------------------------------- reduced-model defaults
-
-def reduced_training(device: str, spec) -> dict:
-    """Keyword arguments of `reduced.build_reduced` for a device's inverse problem `spec`:
-    training samples, the basis' relative projection error and ECSW's relative force-fit error
-    (README: the accuracy and speed they give). The strip's box is +-1 N a pad, 120x the force
-    of the nominal 20 % tip deflection, so it trains on the working range, each pad within +-3x
-    that force; the finger trains on its whole box."""
-    if device == "strip":
-        return dict(n_samples=48, pod_tol=1e-4, ecsw_tol=1e-3,
-                    fraction=3 * strip_nominal_force() / float(np.max(np.abs(spec.upper))))
-    if device == "finger":
-        return dict(n_samples=36, pod_tol=1e-4, ecsw_tol=1e-4)
-    raise ValueError(f"unknown device {device!r}; 'strip' or 'finger'")

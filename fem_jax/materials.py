@@ -22,6 +22,9 @@ import jax
 import jax.numpy as jnp
 
 MATERIALS = ("linear", "corotational", "neo_hookean")
+# SOFA's TetrahedronFEMForceField method names: "small" is small-strain linear elasticity,
+# "large" and "polar" the corotational formulation (large rotations, small strain)
+MATERIAL_ALIASES = {"small": "linear", "large": "corotational", "polar": "corotational"}
 
 
 def check_material(material) -> None:

@@ -265,6 +265,63 @@ def mesh_from_stl(path, max_cell, element="TET10", name=None, min_cell: float | 
     return Mesh(nodes, cells, element, name=name or Path(path).stem), lines, solid
 
 
+# ---------------------------------------------------------------- meshes from other tools
+
+MESHIO_TETS = {"tetra": "TET4", "tetra10": "TET10"}
+MAX_EXTENT_M = 5.0  # [m] a soft robot larger than this means the file's units were misread
+
+
+def read_tet_mesh(path, units: float = 1.0, name: str | None = None) -> Mesh:
+    """A tetrahedral mesh (TET4 or TET10) from any format meshio reads (gmsh .msh, .vtu/.vtk as
+    SOFA scenes use, ...); units: metres per file unit (1e-3 for a mesh in mm). Surface and line
+    cells (a gmsh file's physical groups) are ignored; nodes no tetrahedron uses are dropped.
+    MeshError for a missing or unreadable file, no or mixed tetrahedra, other volume cells
+    (hexahedra, wedges, pyramids are not supported), an implausible size (units), or a mesh that
+    check_mesh rejects (inverted elements: the message names the first)."""
+    import meshio
+
+    path = Path(path)
+    if not path.exists():
+        raise MeshError(f"{path}: mesh file not found")
+    try:
+        m = meshio.read(str(path), file_format="gmsh" if path.suffix == ".msh" else None)
+    except Exception as err:  # meshio raises its own ReadError, KeyError, ValueError by format
+        raise MeshError(f"{path}: meshio cannot read it: {err}") from None
+    kinds = {c.type for c in m.cells}
+    tets = kinds & set(MESHIO_TETS)
+    other_volume = kinds & {"hexahedron", "hexahedron20", "hexahedron27", "wedge", "wedge15", "pyramid", "pyramid13",
+                            "tetra4", "tetra14", "tetra15", "tetra20"}
+    if other_volume:
+        raise MeshError(f"{path}: unsupported volume cells {sorted(other_volume)}; fem_jax needs TET4 (tetra) or "
+                        "TET10 (tetra10) elements")
+    if len(tets) != 1:
+        raise MeshError(f"{path}: {'no tetrahedra' if not tets else 'both tetra and tetra10 cells'} "
+                        f"(cell types {sorted(kinds)}); need one of TET4 or TET10")
+    kind = tets.pop()
+    cells = np.concatenate([c.data for c in m.cells if c.type == kind]).astype(int)
+    used, cells = np.unique(cells, return_inverse=True)
+    nodes = np.asarray(m.points, float)[used, :3] * units
+    extent = float(np.ptp(nodes, axis=0).max())
+    if not 0 < extent <= MAX_EXTENT_M:
+        raise MeshError(f"{path}: the mesh spans {extent:g} m with units {units:g} m per file unit; "
+                        "check the device file's mesh.units")
+    element = MESHIO_TETS[kind]
+    mesh = Mesh(nodes, cells.reshape(-1, ELEMENTS[element].n_nodes), element, name=name or path.stem)
+    check_mesh(mesh)
+    return mesh
+
+
+def write_tet_mesh(mesh: Mesh, path) -> Path:
+    """Write the mesh's nodes [m] and cells with meshio (format from the suffix; .msh is gmsh's,
+    which meshio would otherwise take for ANSYS's)."""
+    import meshio
+
+    path = Path(path)
+    cells = [({"TET4": "tetra", "TET10": "tetra10"}[mesh.element], mesh.cells)]
+    meshio.write(str(path), meshio.Mesh(mesh.nodes, cells), file_format="gmsh" if path.suffix == ".msh" else None)
+    return path
+
+
 # ---------------------------------------------------------------- boundary faces
 
 # local corner triples of the four tetrahedron faces, each with the opposite corner

@@ -80,6 +80,20 @@ class Pad:
     direction: tuple | None = None
 
 
+@dataclass(frozen=True)
+class FaceLoad:
+    """A uniform traction on every boundary face lying on the plane x_axis = at [m] (axis 0, 1,
+    2): its force magnitude in Params.forces [N] is the traction's resultant, along the fixed
+    unit world direction (3,). Nodal shares are the consistent loads int N_a dA / A, exact on
+    straight faces (TRI6: the corner nodes get none, each mid-edge node a third of its face's);
+    a very wide Pad only approximates them."""
+
+    name: str
+    axis: int
+    at: float
+    direction: tuple
+
+
 @dataclass(frozen=True, eq=False)
 class ModelStatic:
     """Host-side, hashable-by-identity data: what jit specialises on (one compile per mesh)."""
@@ -159,6 +173,33 @@ def _pad_weights(mesh: Mesh, faces: np.ndarray, pad: Pad, subdiv: int = 12) -> n
     return w / w.sum()
 
 
+def _face_load_weights(mesh: Mesh, faces: np.ndarray, load: FaceLoad, tol: float = 1e-9) -> np.ndarray:
+    """Nodal shares (n_nodes,) of a unit uniform traction resultant on the faces of the plane."""
+    on = np.all(np.abs(mesh.nodes[faces[:, :3], load.axis] - load.at) < tol, axis=1)
+    if not on.any():
+        raise MeshError(f"mesh {mesh.name!r}: face load {load.name!r}: no boundary face on the plane "
+                        f"{'xyz'[load.axis]} = {load.at:g} m")
+    _, _, area = face_centroids_normals(mesh.nodes, faces[on])
+    N, _ = tri_shape(TRI_QUAD_POINTS, faces.shape[1])  # (n_q, n_fn): degree 4, exact for N_a
+    w = np.zeros(mesh.n_nodes)
+    np.add.at(w, faces[on], area[:, None] * (TRI_QUAD_WEIGHTS @ N)[None, :])
+    return w / area.sum()
+
+
+def load_weights(mesh: Mesh, faces: np.ndarray, load) -> np.ndarray:
+    """Nodal shares (n_nodes,) of a unit force of a Pad or a FaceLoad."""
+    return _face_load_weights(mesh, faces, load) if isinstance(load, FaceLoad) else _pad_weights(mesh, faces, load)
+
+
+def load_direction(load) -> np.ndarray:
+    """The unit world direction (3,) of a Pad's (default: -normal) or a FaceLoad's force."""
+    if isinstance(load, Pad) and load.direction is None:
+        d = -np.asarray(load.normal, float)
+    else:
+        d = np.asarray(load.direction, float)
+    return d / np.linalg.norm(d)
+
+
 def dof_indices(conn: np.ndarray) -> np.ndarray:
     """Flat dof indices (k, 3 n) (node-major, x y z) of the nodes of connectivity conn (k, n)."""
     return (3 * conn[:, :, None] + np.arange(3)).reshape(len(conn), -1)
@@ -190,7 +231,7 @@ def build_model(mesh: Mesh, material="neo_hookean", pads: tuple = (),
     mesh: with node set "clamped" (all components held) and/or symmetry sets fixed_x,
     fixed_y, fixed_z (one component held); optional face set "chamber", node set
     "constraint_layer" (ordered polyline, needs constraint_EA [N] > 0) and point sets
-    (embedded effectors). pads: Pad specs, in the order of Params.forces.
+    (embedded effectors). pads: Pad or FaceLoad specs, in the order of Params.forces.
     """
     check_material(material)
     if not any(k in mesh.node_sets for k in ("clamped",) + SYMMETRY_SETS):
@@ -231,12 +272,8 @@ def build_model(mesh: Mesh, material="neo_hookean", pads: tuple = (),
     indptr = np.concatenate([[0], np.cumsum(np.bincount(cols, minlength=n_free))]).astype(np.int32)
 
     faces = boundary_faces(mesh)
-    pad_w = np.stack([_pad_weights(mesh, faces, p) for p in pads]) if pads else np.zeros((0, n_nodes))
-    pad_d = []
-    for p in pads:
-        d = -np.asarray(p.normal, float) if p.direction is None else np.asarray(p.direction, float)
-        pad_d.append(d / np.linalg.norm(d))
-    pad_d = np.array(pad_d).reshape(-1, 3)
+    pad_w = np.stack([load_weights(mesh, faces, p) for p in pads]) if pads else np.zeros((0, n_nodes))
+    pad_d = np.array([load_direction(p) for p in pads]).reshape(-1, 3)
 
     Nq, _ = tet_shape(etype.quad_points, etype.n_nodes)  # (n_q, n_en)
     nodal_volume = np.zeros(n_nodes)

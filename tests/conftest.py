@@ -12,28 +12,32 @@ import tempfile  # noqa: E402
 
 import pytest  # noqa: E402
 
-import fem_jax as fj  # noqa: E402
 from fem_jax import devices as dv  # noqa: E402
+from fem_jax import parametric as pm  # noqa: E402
 
 
 @pytest.fixture(scope="session")
 def strip():
-    return dv.strip_model("neo_hookean", max_cell=(0.010, 0.005, 0.002), min_cell=None)  # coarse, uniform: test cost
+    return dv.device_model(dv.load("strip"), max_cell=(0.010, 0.005, 0.002), min_cell=None)  # coarse, uniform: test cost
 
 
-def build_small_finger():
-    """A short finger, coarse: same features (chamber, constraint layer, pads) at test cost (also
-    built by test processes of their own, which import this)."""
-    g = dv.FingerGeometry(length=0.04, pad_positions=(0.02,), sensor_length=0.03, n_sensor_points=3)
-    stl = pathlib.Path(tempfile.mkdtemp()) / "finger_small.stl"
-    dv.write_finger_stl(g, stl)
-    mesh = dv.finger_mesh(max_cell=(0.012, 0.009, 0.0105), g=g, stl=stl)
-    return fj.build_model(mesh, "neo_hookean", pads=dv.finger_pads(g), constraint_EA=g.layer_EA)
+def small_finger_device() -> dv.Device:
+    """A short finger, coarse: same features (chamber, constraint layer, pads) at test cost,
+    written as a device file into a fresh temporary directory (also by test processes of their
+    own, which import this)."""
+    g = pm.FingerGeometry(length=0.04, pad_positions=(0.02,), sensor_length=0.03, n_sensor_points=3)
+    return dv.load(pm.write_finger_device(g, pathlib.Path(tempfile.mkdtemp()), "finger_small",
+                                          max_cell=(0.012, 0.009, 0.0105)))
 
 
 @pytest.fixture(scope="session")
-def small_finger():
-    return build_small_finger()
+def small_finger_dev():
+    return small_finger_device()
+
+
+@pytest.fixture(scope="session")
+def small_finger(small_finger_dev):
+    return dv.device_model(small_finger_dev)
 
 
 @pytest.fixture(autouse=True, scope="module")

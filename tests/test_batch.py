@@ -11,14 +11,15 @@ import pytest
 import fem_jax as fj
 from fem_jax import batch as bt
 from fem_jax import devices as dv
+from fem_jax import parametric as pm
 from fem_jax import inverse as inv
 from fem_jax import reduced as rd
 
 
 @pytest.fixture(scope="module")
-def finger_case(small_finger):
+def finger_case(small_finger, small_finger_dev):
     p = fj.make_params(small_finger, E=1.37e6, nu=0.45)
-    spec = dv.finger_spec(small_finger, p, pad="x20mm", qp="jax")
+    spec = dv.device_spec(small_finger, small_finger_dev, p, pads="x20mm", qp="jax")
     rm = rd.build_reduced(small_finger, spec, p, n_samples=12, pod_tol=1e-5, ecsw_tol=1e-4, n_predictors=64,
                           progress=False)
     lams = rd.sample_actuation(spec, 5, seed=11)  # not the training samples (seed 0) nor the predictors (1)
@@ -46,14 +47,14 @@ def test_batch_equals_sequential_reduced_estimates(finger_case):
 
 def test_batch_flags_frames_it_cannot_estimate(finger_case):
     model, p, spec, rm, lams, targets, _ = finger_case
-    too_hard = fj.solve_full(model, p._replace(pressure=jnp.asarray(5e3), forces=jnp.array([2.0 * dv.FINGER_MAX_FORCE])))[1]
+    too_hard = fj.solve_full(model, p._replace(pressure=jnp.asarray(5e3), forces=jnp.array([2.0 * pm.FINGER_MAX_FORCE])))[1]
     T = np.stack([targets[0], targets[1], np.asarray(inv.readout(model, spec, too_hard)), targets[2]])
     T[1, 0] = np.nan
-    K = np.array([[lams[0, 0]], [lams[1, 0]], [5e3], [dv.FINGER_MAX_PRESSURE * 2]])
+    K = np.array([[lams[0, 0]], [lams[1, 0]], [5e3], [pm.FINGER_MAX_PRESSURE * 2]])
     out = bt.estimate_batch(rm, spec, p, T, K, chunk=4)
     assert [inv.Status(int(s)) for s in out.status] == [inv.Status.CONVERGED, inv.Status.BAD_INPUT,
                                                         inv.Status.POOR_FIT, inv.Status.BAD_INPUT]
-    assert float(out.lam[2, 1]) <= dv.FINGER_MAX_FORCE + 1e-9
+    assert float(out.lam[2, 1]) <= pm.FINGER_MAX_FORCE + 1e-9
     # an iteration budget too small to converge: flagged, and no number comes out of it
     short = bt.estimate_batch(rm, dataclasses.replace(spec, max_gn_iters=1), p, targets[:2], lams[:2, :1])
     assert set(np.asarray(short.status).tolist()) <= {inv.MAX_ITERATIONS, inv.EQUILIBRIUM_FAILED}
@@ -126,14 +127,14 @@ def test_batch_gradients_agree_with_the_full_model(finger_case):
 def strip_case():
     """The default (graded) strip pushed by two pads the estimator does not have (at 50 and
     100 mm), through a loading cycle in the working range, as experiments.bench_estimate."""
-    g = dv.StripGeometry()
+    dev, g = dv.load("strip"), pm.StripGeometry()
     extra = tuple(fj.Pad(f"t{x}mm", (x * 1e-3, g.width / 2, 0.0), (0.0, 0.0, -1.0), g.pad_radius) for x in (50, 100))
-    strip = fj.build_model(dv.strip_mesh(), "neo_hookean", pads=dv.strip_pads(g) + extra)
-    p = fj.make_params(strip, **dv.STRIP_MATERIAL)
-    spec = dv.strip_spec(strip, p, qp="jax")
-    rm = rd.build_reduced(strip, spec, p, **dv.reduced_training("strip", spec), progress=False)
+    strip = fj.build_model(dv.device_mesh(dev), dev.material.law, pads=dev.pads + extra)
+    p = dv.device_params(strip, dev)
+    spec = dv.device_spec(strip, dev, p, qp="jax")
+    rm = rd.build_reduced(strip, spec, p, **dv.reduced_training(dev), progress=False)
     s = np.linspace(0, 2 * np.pi, 32)
-    f = 0.5 * dv.strip_nominal_force() * np.stack([np.sin(s), -0.6 * np.sin(2 * s + 0.5)], 1)
+    f = 0.5 * pm.strip_nominal_force() * np.stack([np.sin(s), -0.6 * np.sin(2 * s + 0.5)], 1)
     i = [strip.static.pad_names.index(n) for n in ("t50mm", "t100mm")]
     U = [fj.solve_full(strip, p._replace(forces=p.forces.at[jnp.asarray(i)].set(jnp.asarray(fk))))[1] for fk in f]
     targets = np.array([np.asarray(inv.readout(strip, spec, u)) for u in U])
@@ -150,7 +151,7 @@ def test_batch_converges_on_every_strip_frame(strip_case):
     assert np.all(np.asarray(out.status) == inv.CONVERGED), np.asarray(out.status)
     assert float(np.abs(np.asarray(out.markers) - markers).max()) < 1e-3 * length
     # predictors only far out (16, uniform in the whole training box): every first step overshoots
-    far = rd.with_predictors(rm, spec, p, rd.sample_actuation(spec, 16, dv.reduced_training("strip", spec)["fraction"]))
+    far = rd.with_predictors(rm, spec, p, rd.sample_actuation(spec, 16, dv.reduced_training(dv.load("strip"))["fraction"]))
     out_far = bt.estimate_batch(far, spec, p, targets)
     assert np.all(np.asarray(out_far.status) == inv.CONVERGED), np.asarray(out_far.status)
     assert float(np.abs(np.asarray(out_far.markers - out.markers)).max()) < 1e-6 * length

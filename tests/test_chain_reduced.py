@@ -13,16 +13,16 @@ from fem_jax.model import full_displacement, make_params
 from fem_jax.solver import equilibrium
 
 
-def test_reduced_chain_matches_the_full_chain(small_finger):
-    model = small_finger
-    spec = dv.finger_spec(model, make_params(model, **dv.FINGER_MATERIAL), pad=model.static.pad_names[0])
-    est = ch.Estimator("finger", model, spec, (0.02,))
-    red = ch.reduced_chain(est, ch.model_params(dv.FINGER_MATERIAL["E"]))
-    mp = ch.model_params(1.2 * dv.FINGER_MATERIAL["E"], 0.9)  # not the training material
+def test_reduced_chain_matches_the_full_chain(small_finger, small_finger_dev):
+    model, mat = small_finger, small_finger_dev.material
+    spec = dv.device_spec(model, small_finger_dev, dv.device_params(model, small_finger_dev), pads=model.static.pad_names[0])
+    est = ch.Estimator(small_finger_dev, model, spec, (0.02,))
+    red = ch.reduced_chain(est, ch.model_params(mat.E))
+    mp = ch.model_params(1.2 * mat.E, 0.9)  # not the training material
     pressures, forces = np.array([0.0, 8e3, 15e3, 20e3]), np.array([1.0, 0.0, 2.0, 3.5])
     targets = []
     for p, F in zip(pressures, forces):
-        par = make_params(model, E=1.2 * dv.FINGER_MATERIAL["E"], nu=dv.FINGER_MATERIAL["nu"], scale=0.9, pressure=p,
+        par = make_params(model, E=1.2 * mat.E, nu=mat.nu, scale=0.9, pressure=p,
                           forces=np.array([F]))
         targets.append(np.asarray(readout(model, spec, full_displacement(model, equilibrium(model, par).u))))
     pad_x = np.full(4, 0.02)

@@ -22,14 +22,14 @@ CAMERA = {"K": [[800.0, 0.0, 320.0], [0.0, 800.0, 240.0], [0.0, 0.0, 1.0]], "dis
 def recording(rig="strip", protocol="hand", session="train", seed=0):
     """A small valid (meta, streams) pair; every stream on its own clock, offset from the others."""
     rng = np.random.default_rng(seed)
-    names = ds.expected_streams(rig, protocol)
+    names = ds.expected_streams(protocol, pressure=rig == "finger")
     t = {s: 0.01 * i + np.arange(SIZES[s]) / RATES[s] for i, s in enumerate(names)}
     fields = {"sensor": {"counts": rng.integers(100, 4000, (SIZES["sensor"], 8))},
               "camera": {"markers_px": rng.uniform(0, 640, (SIZES["camera"], 11, 2)),
                          "base_px": rng.uniform(0, 640, (SIZES["camera"], 2))},
               "pressure": {"pressure_pa": rng.uniform(0, 1800, SIZES["pressure"])},
               "force": {"force_n": rng.uniform(0, 5, SIZES["force"])}}
-    meta = {"format": ds.RECORDING_FORMAT, "rig": rig, "session": session, "protocol": protocol,
+    meta = {"format": ds.RECORDING_FORMAT, "device": rig, "session": session, "protocol": protocol,
             "duration_s": 1.0, "streams": {s: ds.stream_meta(s, RATES[s]) for s in names}, "board": dict(BOARD),
             "contacts": [{"t_start": 0.1, "t_end": 0.4, "pad_x_m": 0.0425}] if protocol == "arm" else [],
             "pressure_nominal_pa": 1500.0 if rig == "finger" else None}
@@ -64,25 +64,42 @@ def test_recording_round_trip(tmp_path, rig, protocol):
     assert ds.write_recording(tmp_path / "rec", meta, streams) == tmp_path / "rec"
     rec = ds.load_recording(tmp_path / "rec")
     assert_same(rec, meta, streams)
-    assert (rec.rig, rec.protocol, rec.session, rec.n_seg, rec.n_markers) == (rig, protocol, "train", 8, 11)
+    assert (rec.device, rec.protocol, rec.session, rec.n_seg, rec.n_markers) == (rig, protocol, "train", 8, 11)
     c = streams["sensor"]["counts"]
     np.testing.assert_allclose(rec.resistance_ohm, BOARD["r_ref_ohm"] * c / (4095 - c), rtol=1e-15)
 
 
 def test_dataset_round_trip(tmp_path):
     recs = {"train": recording("finger", "hand", "train", 1), "test": recording("finger", "arm", "test", 2)}
-    ds.write_dataset(tmp_path / "finger", {"rig": "finger", "description": "two sessions"}, CAMERA, recs,
+    ds.write_dataset(tmp_path / "finger", {"device": "finger", "description": "two sessions"}, CAMERA, recs,
                      truth={"E_pa": np.float64(1.37e6), "pad_forces_n": np.arange(3.0)})
     d = ds.load_dataset(tmp_path / "finger")
-    assert (d.rig, d.description, d.camera) == ("finger", "two sessions", CAMERA)
+    assert (d.device, d.description, d.camera) == ("finger", "two sessions", CAMERA)
     assert list(d.recordings) == ["train", "test"]
     for s, (meta, streams) in recs.items():
         assert_same(d[s], meta, streams)
     on_disk = json.loads((tmp_path / "finger" / "dataset.json").read_text())
-    assert on_disk == {"format": ds.DATASET_FORMAT, "camera": "camera.json", "rig": "finger",
+    assert on_disk == {"format": ds.DATASET_FORMAT, "camera": "camera.json", "device": "finger",
                        "description": "two sessions", "recordings": {"train": "train", "test": "test"}}
     truth = json.loads((tmp_path / "finger" / "truth.json").read_text())
     assert truth == {"E_pa": 1.37e6, "pad_forces_n": [0.0, 1.0, 2.0]}
+
+
+def test_version_1_files_are_read_with_their_rig_as_the_device(tmp_path):
+    """Format 1 named the device "rig"; such datasets (the bundled ones) still load."""
+    path = _dataset(tmp_path)
+    for file, tag in ((path / "dataset.json", "fem_jax.dataset/1"), (path / "train" / "meta.json", "fem_jax.recording/1"),
+                      (path / "val" / "meta.json", "fem_jax.recording/1")):
+        doc = json.loads(file.read_text())
+        doc["format"], doc["rig"] = tag, doc.pop("device")
+        file.write_text(json.dumps(doc))
+    d = ds.load_dataset(path)
+    assert d.device == "strip" and d["train"].device == "strip"
+    doc = json.loads((path / "dataset.json").read_text())
+    doc["format"] = ds.DATASET_FORMAT  # version 2 with the old key: refused, named
+    (path / "dataset.json").write_text(json.dumps(doc))
+    with pytest.raises(DatasetError, match=r"dataset\.json: 'device': missing key"):
+        ds.load_dataset(path)
 
 
 def test_resistance_inverts_the_divider():
@@ -107,9 +124,9 @@ def test_writer_never_overwrites(tmp_path):
         ds.write_recording(tmp_path / "rec", *recording(seed=1))
     assert_same(ds.load_recording(tmp_path / "rec"), meta, streams)
 
-    ds.write_dataset(tmp_path / "set", {"rig": "strip", "description": "first"}, CAMERA, {"train": (meta, streams)})
+    ds.write_dataset(tmp_path / "set", {"device": "strip", "description": "first"}, CAMERA, {"train": (meta, streams)})
     with pytest.raises(FileExistsError, match=re.escape(str(tmp_path / "set"))):
-        ds.write_dataset(tmp_path / "set", {"rig": "strip", "description": "second"}, CAMERA,
+        ds.write_dataset(tmp_path / "set", {"device": "strip", "description": "second"}, CAMERA,
                          {"train": recording(seed=1)})
     assert ds.load_dataset(tmp_path / "set").description == "first"
 
@@ -120,7 +137,7 @@ def test_failed_writes_leave_nothing(tmp_path, monkeypatch):
     with pytest.raises(DatasetError, match="base_px"):
         ds.write_recording(tmp_path / "rec", meta, streams)
     with pytest.raises(DatasetError, match="base_px"):
-        ds.write_dataset(tmp_path / "set", {"rig": "strip", "description": ""}, CAMERA, {"train": (meta, streams)})
+        ds.write_dataset(tmp_path / "set", {"device": "strip", "description": ""}, CAMERA, {"train": (meta, streams)})
     assert list(tmp_path.iterdir()) == []
 
     calls, savez = [], np.savez_compressed
@@ -199,12 +216,14 @@ BAD_RECORDINGS = {
     "saturated counts": (_saturated, r"sensor\.npz: 'counts': saturated ADC count .* at frame 3, segment 2: got 4095"),
     "counts out of range": (_out_of_range,
                             r"sensor\.npz: 'counts': count out of ADC range \[0, 4095\] at frame 5, segment 1"),
-    "wrong format tag": (lambda m, s: _set(m, ["format"], "fem_jax.recording/2"),
-                         r"meta\.json: 'format': unsupported format tag 'fem_jax.recording/2'"),
+    "wrong format tag": (lambda m, s: _set(m, ["format"], "fem_jax.recording/3"),
+                         r"meta\.json: 'format': unsupported format tag 'fem_jax.recording/3'"),
     "missing required stream": (lambda m, s: (_set(m, ["streams", "force"], _DELETE), _set(s, ["force"], _DELETE)),
-                                r"meta\.json: 'streams': missing required stream 'force' \(a finger arm recording"),
-    "stream not for this rig": (lambda m, s: _set(m, ["rig"], "strip"),
-                                r"meta\.json: 'streams': unexpected stream 'pressure' \(a strip arm recording"),
+                                r"meta\.json: 'streams': missing required stream 'force' \(an 'arm' recording"),
+    "nominal pressure, no stream": (lambda m, s: (_set(m, ["streams", "pressure"], _DELETE), _set(s, ["pressure"], _DELETE)),
+                                    r"meta\.json: 'pressure_nominal_pa': device 'finger' records no pressure stream"),
+    "stream not for the protocol": (lambda m, s: _set(m, ["protocol"], "hand"),
+                                    r"meta\.json: 'streams': unexpected stream 'force' \(a 'hand' recording"),
     "missing stream file": (lambda m, s: _set(s, ["force"], _DELETE), r"force\.npz: missing file"),
     "missing meta key": (lambda m, s: _set(m, ["board"], _DELETE), r"meta\.json: 'board': missing key"),
     "bad board": (lambda m, s: _set(m, ["board", "adc_bits"], 12.0),
@@ -245,7 +264,7 @@ def test_loader_rejects_unreadable_files(tmp_path):
 
 
 def _dataset(tmp_path, **recs):
-    ds.write_dataset(tmp_path / "set", {"rig": "strip", "description": ""}, CAMERA,
+    ds.write_dataset(tmp_path / "set", {"device": "strip", "description": ""}, CAMERA,
                      recs or {"train": recording(), "val": recording(session="val", seed=3)})
     return tmp_path / "set"
 
@@ -269,8 +288,8 @@ def _edit_json(file, edit):
     ("dataset.json", lambda d: _set(d, ["camera"], "truth.json"), r"dataset\.json: 'camera': expected a plain name"),
     ("dataset.json", lambda d: _set(d, ["recordings", "val"], "../val"), r"dataset\.json: 'recordings\.val'"),
     ("dataset.json", lambda d: _set(d, ["recordings", "test"], "test"), r"test/meta\.json: missing file"),
-    ("dataset.json", lambda d: _set(d, ["rig"], "finger"),
-     r"train/meta\.json: 'rig': rig mismatch: dataset\.json says 'finger', got 'strip'"),
+    ("dataset.json", lambda d: _set(d, ["device"], "finger"),
+     r"train/meta\.json: 'device': device mismatch: dataset\.json says 'finger', got 'strip'"),
     ("dataset.json", lambda d: _set(d, ["recordings"], {"val": "train"}),
      r"train/meta\.json: 'session': listed as 'val'"),
 ])
@@ -286,10 +305,15 @@ def test_dataset_rejects_inconsistent_recordings(tmp_path):
     streams["sensor"]["counts"] = streams["sensor"]["counts"][:, :7]
     with pytest.raises(DatasetError, match=r"val/sensor\.npz: 'counts': n_seg = 7 differs from 8 in recording 'train'"):
         _dataset(tmp_path, train=recording(), val=(meta, streams))
-    with pytest.raises(DatasetError, match=r"train/meta\.json: 'rig': rig mismatch"):
+    with pytest.raises(DatasetError, match=r"train/meta\.json: 'device': device mismatch"):
         _dataset(tmp_path, train=recording("finger", "hand"))
+    meta, streams = recording("strip", "hand", "val")  # no pressure stream, but of the finger
+    meta["device"] = "finger"
+    with pytest.raises(DatasetError, match=r"val/meta\.json: 'streams': a pressure stream in recording 'train' but not"):
+        ds.write_dataset(tmp_path / "set", {"device": "finger", "description": ""}, CAMERA,
+                         {"train": recording("finger", "hand"), "val": (meta, streams)})
     with pytest.raises(DatasetError, match=r"camera\.json: 'K': wrong shape"):
-        ds.write_dataset(tmp_path / "set", {"rig": "strip", "description": ""}, {**CAMERA, "K": [1.0]},
+        ds.write_dataset(tmp_path / "set", {"device": "strip", "description": ""}, {**CAMERA, "K": [1.0]},
                          {"train": recording()})
     assert list(tmp_path.iterdir()) == []
 

@@ -11,7 +11,6 @@ from calibration import chain as ch
 from calibration import diagnosis as dg
 from calibration import identify as idf
 from conftest import file_access
-from fem_jax import devices as dv
 
 DATA = Path(__file__).resolve().parents[1] / "datasets"
 
@@ -20,7 +19,7 @@ DATA = Path(__file__).resolve().parents[1] / "datasets"
 def strip_ctx():
     """The staged strip calibration of the marker-offset recording with its reduced chain."""
     data = idf.prepare(DATA / "strip_marker_offsets")
-    est = ch.make_estimator("strip")
+    est = ch.make_estimator(data.device)
     reg, mp, _ = idf.staged_calibration(est, data, jax.random.PRNGKey(0))
     red = ch.reduced_chain(est, mp)
     return data, est, red, reg, mp, dg.make_context(est, red, reg, mp, data)
@@ -90,7 +89,7 @@ def test_blind_strip_marker_offsets_no_wrong_cause_and_never_reads_truth(tmp_pat
     assert not [e for e in events if "truth.json" in e[1]]
     assert any(p.endswith("sensor.npz") for _, p in events)
     assert {f["effect"] for f in doc["ranking"] if f["verdict"] == "present"} <= {"marker_offsets"}
-    assert {f["effect"] for f in doc["ranking"]} == {c.name for c in dg.candidates("strip", 11)}
+    assert {f["effect"] for f in doc["ranking"]} == {c.name for c in dg.candidates(("sensor",), 11)}
     assert all(f["verdict"] in ("present", "not_detectable", "absent") for f in doc["ranking"])
     for name in ("diagnosis.json", "report.md", "diagnosis.png", "calibration.npz"):
         assert (tmp_path / "out" / name).exists()
@@ -138,8 +137,10 @@ def test_nuisance_absorbs_what_it_explains():
 
 
 def test_finger_candidates_cover_its_streams():
-    cands = {c.name: c for c in dg.candidates("finger", 11)}
+    finger = idf.prepare(DATA / "finger_none")
+    streams = set().union(*(rec.streams for rec in finger.recordings.values()))
+    cands = {c.name: c for c in dg.candidates(tuple(streams), 11)}
     assert cands["time_offset"].params == ("sensor_s", "pressure_s", "force_s")
-    assert "ft_bias_drift" in cands and "ft_bias_drift" not in {c.name for c in dg.candidates("strip", 11)}
+    assert "ft_bias_drift" in cands and "ft_bias_drift" not in {c.name for c in dg.candidates(("sensor", "camera"), 11)}
     assert not set(cands) & set(dg.UNTESTED)
-    assert dv.FingerGeometry().pad_positions  # the finger's contact points exist for its chain
+    assert ch.make_estimator(finger.device).pad_x  # the finger's contact points exist for its chain

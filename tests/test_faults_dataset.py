@@ -36,7 +36,7 @@ def recording(rig="finger", protocol="arm", session="test", seed=0):
     with values a bench could produce: counts mid-range, markers inside the image, forces of a few N,
     pressures of ~15 kPa."""
     rng = np.random.default_rng(seed)
-    names = ds.expected_streams(rig, protocol)
+    names = ds.expected_streams(protocol, pressure=rig == "finger")
     t = {s: OFFSETS[s] + np.arange(round(DURATION * RATES[s]) + 1) / RATES[s] for s in names}
     make = {"sensor": lambda n: {"counts": rng.integers(1500, 2500, (n, 8)).astype(np.uint16)},
             "camera": lambda n: {"markers_px": rng.uniform([100.0, 100.0], [540.0, 380.0], (n, 11, 2)),
@@ -44,7 +44,7 @@ def recording(rig="finger", protocol="arm", session="test", seed=0):
             "pressure": lambda n: {"pressure_pa": rng.uniform(14_000.0, 16_000.0, n)},
             "force": lambda n: {"force_n": rng.uniform(0.0, 5.0, n)}}
     fields = {s: make[s](len(t[s])) for s in names}
-    meta = {"rig": rig, "session": session, "protocol": protocol, "duration_s": DURATION,
+    meta = {"device": rig, "session": session, "protocol": protocol, "duration_s": DURATION,
             "streams": {s: ds.stream_meta(s, RATES[s]) for s in names}, "board": dict(BOARD),
             "contacts": [{"t_start": 0.5, "t_end": 3.0, "pad_x_m": 0.0425}] if protocol == "arm" else [],
             "pressure_nominal_pa": 15_000.0 if rig == "finger" else None}
@@ -56,7 +56,7 @@ def dataset(tmp_path):
     """A valid finger dataset written by the package's writer (test: arm; train: hand), with a
     truth.json that is itself a valid camera calibration (so reading it would go unnoticed)."""
     path = tmp_path / "finger"
-    ds.write_dataset(path, {"rig": "finger", "description": "faults"}, CAMERA,
+    ds.write_dataset(path, {"device": "finger", "description": "faults"}, CAMERA,
                      {"test": recording(), "train": recording(protocol="hand", session="train", seed=1)},
                      truth={**CAMERA, "K": [[1.0, 0.0, 0.5], [0.0, 1.0, 0.5], [0.0, 0.0, 1.0]], "E_pa": 1.2e6})
     ds.load_dataset(path)  # valid as written
@@ -165,7 +165,7 @@ def test_implausible_intrinsics_are_refused(dataset, K, message):
     edit_json(dataset / "camera.json", lambda c: c.update(K=K))
     refused(dataset, r"finger/camera\.json: " + message)
     with pytest.raises(DatasetError, match=message):
-        ds.write_dataset(dataset.parent / "new", {"rig": "finger", "description": ""}, {**CAMERA, "K": K},
+        ds.write_dataset(dataset.parent / "new", {"device": "finger", "description": ""}, {**CAMERA, "K": K},
                          {"test": recording()})
 
 
@@ -235,7 +235,7 @@ def test_markers_outside_the_image_are_refused(dataset):
     meta, streams = recording()
     streams["camera"]["base_px"][2] = [-1000.0, 100.0]
     with pytest.raises(DatasetError, match=r"camera\.npz: 'base_px': pixel \(-1000, 100\) at frame 2"):
-        ds.write_dataset(dataset.parent / "new", {"rig": "finger", "description": ""}, CAMERA,
+        ds.write_dataset(dataset.parent / "new", {"device": "finger", "description": ""}, CAMERA,
                          {"test": (meta, streams)})
     assert not (dataset.parent / "new").exists()
 

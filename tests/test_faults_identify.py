@@ -31,6 +31,7 @@ from calibration import identify as idf
 from calibration import regressors as rg
 from calibration.frames import Frames
 from fem_jax import devices as dv
+from fem_jax import parametric as pm
 from fem_jax.inverse import Status
 
 E_START = 1.5e6  # [Pa]
@@ -52,7 +53,7 @@ def _fake_finger(n=24, seed=0, sessions=("train", "sweep", "val")) -> idf.RigDat
         f = Frames(np.arange(n) / 30.0, R, rng.normal(0.03, 0.01, (n, 8, 2)), np.linspace(1e3, 2e3, n), force,
                    np.zeros(n, int), (0.02,))
         sessions[s] = (f, 0.03 + 0.01 * np.tanh(np.log(R / 1e4) @ rng.normal(size=(8, 16))))
-    return idf.RigData("finger", {s: f for s, (f, _) in sessions.items()}, {s: y for s, (_, y) in sessions.items()},
+    return idf.RigData(dv.load("finger"), {s: f for s, (f, _) in sessions.items()}, {s: y for s, (_, y) in sessions.items()},
                        {s: f.resistance for s, (f, _) in sessions.items()}, {s: np.arange(n) for s in sessions})
 
 
@@ -229,20 +230,21 @@ def test_every_fit_names_the_session_and_frames_of_nan_data(fake):
 
 
 def test_frame_errors_count_failed_frames_as_failed():
-    rig_base = np.array([0.0, dv.FingerGeometry().base_thickness / 2])
+    finger = dv.load("finger")
+    rig_base = np.array([0.0, pm.FingerGeometry().base_thickness / 2])
     cam = rig_base + np.array([[[0.01, 0.0], [0.02, 0.0]]] * 3)
     est = cam + np.array([0.0001, 0.0])
     status = np.array([Status.CONVERGED, Status.POOR_FIT, Status.BAD_INPUT])
-    m, f = idf.frame_errors("finger", est, cam, np.array([1.0, 1.0, np.nan]), np.array([1.1, 1.0, 1.0]), status)
+    m, f = idf.frame_errors(finger, est, cam, np.array([1.0, 1.0, np.nan]), np.array([1.1, 1.0, 1.0]), status)
     np.testing.assert_allclose(m[0], [1.0, 0.5])
     np.testing.assert_allclose(f, [2.0, idf.FAILED_PCT, idf.FAILED_PCT])  # 0.1 N of 5 N; failed: 100 %
     assert np.all(m[1:] == idf.FAILED_PCT)
 
 
 @pytest.fixture(scope="module")
-def small_setup(small_finger):
+def small_setup(small_finger, small_finger_dev):
     from test_identify import _small_finger_data
-    return _small_finger_data(small_finger)
+    return _small_finger_data(small_finger, small_finger_dev)
 
 
 def test_chain_frames_that_fail_are_left_out_and_counted(small_setup):
@@ -285,7 +287,8 @@ def _load_setup(path):
     frames = {s: Frames(*[z[f"{s}.{n}"] for n in Frames._fields[:-1]], tuple(z[f"{s}.pads"].tolist()))
               for s in sessions}
     get = lambda field: {s: z[f"{s}.{field}"] for s in sessions}  # noqa: E731
-    data = idf.RigData("finger", frames, get("Y"), get("X"), get("valid"))
+    from conftest import small_finger_device  # the device the setup was made for
+    data = idf.RigData(small_finger_device(), frames, get("Y"), get("X"), get("valid"))
     template = rg.init_finger_mlp(jax.random.PRNGKey(1), n_out=data.Y["val"].shape[1])
     return data, jax.flatten_util.ravel_pytree(template)[1](jnp.asarray(z["reg"]))
 
@@ -302,15 +305,15 @@ def _worker(argv):
     a = ap.parse_args(argv)
     jax.config.update("jax_enable_x64", True)
     data, reg = _load_setup(a.setup)
-    from conftest import build_small_finger  # the worker process builds its own
-    est = ch.Estimator("finger", build_small_finger(), None, (0.02,))  # forward model only: no spec
+    dev = data.device  # the worker process builds its own
+    est = ch.Estimator(dev, dv.device_model(dev), None, (0.02,))  # forward model only: no spec
     theta0 = {"model": ch.model_params(E_START * (1 + a.rel_E), 1.0), "regressor": reg}
     theta, hist = idf.joint_fit(theta0, est, data, RESUME_OPTIONS, KEY, checkpoint=pathlib.Path(a.checkpoint),
                                 progress=False, stop_after=a.stop_after)
     np.savez(a.out, theta=_flat(theta), losses=[s["total"] for s in hist["steps"]])
 
 
-def test_killed_finger_fit_resumes_in_a_new_process(small_setup, small_finger, tmp_path):
+def test_killed_finger_fit_resumes_in_a_new_process(small_setup, small_finger, small_finger_dev, tmp_path):
     """Process 1 runs 2 of 3 steps and stops with its checkpoint; process 2 starts from an E
     that differs in the 10th digit (as two processes' staged E do) and must resume, not
     refuse and not restart, to the uninterrupted run's result."""
@@ -330,7 +333,7 @@ def test_killed_finger_fit_resumes_in_a_new_process(small_setup, small_finger, t
     assert len(r1["losses"]) == 2 and len(r2["losses"]) == 3
     np.testing.assert_array_equal(r2["losses"][:2], r1["losses"])
     # the result of the uninterrupted fit (sparse solves differ between processes in the last digits)
-    est = ch.Estimator("finger", small_finger, None, (0.02,))
+    est = ch.Estimator(small_finger_dev, small_finger, None, (0.02,))
     theta0 = {"model": ch.model_params(E_START, 1.0), "regressor": reg}
     theta, hist = idf.joint_fit(theta0, est, data, RESUME_OPTIONS, KEY, progress=False)
     np.testing.assert_allclose(r2["theta"], _flat(theta), rtol=1e-8, atol=1e-10)

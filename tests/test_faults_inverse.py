@@ -12,14 +12,15 @@ import fem_jax as fj
 from calibration import chain as ch
 from experiments.lab import config as lc
 from fem_jax import devices as dv
+from fem_jax import parametric as pm
 from fem_jax import inverse as inv
 from fem_jax.mesh import MeshError, check_mesh
 
 
 @pytest.fixture(scope="module")
-def finger_case(small_finger):
+def finger_case(small_finger, small_finger_dev):
     p = fj.make_params(small_finger, E=1.37e6, nu=0.45)
-    spec = dv.finger_spec(small_finger, p, pad="x20mm")
+    spec = dv.device_spec(small_finger, small_finger_dev, p, pads="x20mm")
     return small_finger, p, spec
 
 
@@ -42,9 +43,9 @@ def test_impossible_targets_are_poor_fits_not_converged(finger_case):
     assert int(est.status) == inv.Status.POOR_FIT
     assert _rms(est.effector_residual) > spec.poor_fit_factor * spec.noise
     # a shape that needs 5x the force bound: the force sits at its bound and the residual is large
-    target = _readout_of(model, spec, p._replace(pressure=jnp.asarray(5e3), forces=jnp.array([5 * dv.FINGER_MAX_FORCE])))
+    target = _readout_of(model, spec, p._replace(pressure=jnp.asarray(5e3), forces=jnp.array([5 * pm.FINGER_MAX_FORCE])))
     est = inv.estimate(model, spec, p, target, [5e3])
-    assert np.isclose(float(est.lam[1]), dv.FINGER_MAX_FORCE)
+    assert np.isclose(float(est.lam[1]), pm.FINGER_MAX_FORCE)
     assert int(est.status) == inv.Status.POOR_FIT
     # differentiable_estimate exposes the same status to its callers
     _, _, res = inv.differentiable_estimate(model, spec, p, jnp.asarray(moved), jnp.asarray([5e3]))
@@ -85,12 +86,12 @@ def test_status_names_and_noise_estimate():
         inv.residual_noise(np.full((2, 2), np.nan))
 
 
-def test_noise_is_required_and_positive(finger_case):
+def test_noise_is_required_and_positive(finger_case, small_finger_dev):
     model, p, _ = finger_case
     with pytest.raises(TypeError, match="noise"):
         inv.make_spec(model, p, ("pressure", "x20mm"), (True, False), (0, 0), (1e4, 5.0), "sensor", "positions")
     with pytest.raises(ValueError, match="readout noise must be a positive"):
-        dv.finger_spec(model, p, pad="x20mm", noise=-1.0)
+        dv.device_spec(model, small_finger_dev, p, pads="x20mm", noise=-1.0)
 
 
 def test_malformed_inputs_name_the_problem(finger_case, strip):
@@ -103,14 +104,14 @@ def test_malformed_inputs_name_the_problem(finger_case, strip):
     with pytest.raises(ValueError, match="previous must be an EstimateResult"):
         inv.estimate(model, spec, p, np.zeros(m), [1e3], previous=(np.zeros(3), np.zeros(2)))
     ps = fj.make_params(strip, E=30e6, nu=0.45)
-    other = inv.estimate(strip, dv.strip_spec(strip, ps), ps, np.zeros(len(strip.static.mesh.point_sets["sensor"])))
+    other = inv.estimate(strip, dv.device_spec(strip, dv.load("strip"), ps), ps, np.zeros(len(strip.static.mesh.point_sets["sensor"])))
     with pytest.raises(ValueError, match="previous is from another model"):
         inv.estimate(model, spec, p, np.zeros(m), [1e3], previous=other)
 
 
-def test_measured_pressure_out_of_range_is_bad_input_not_clipped(finger_case):
+def test_measured_pressure_out_of_range_is_bad_input_not_clipped(finger_case, small_finger_dev):
     model, p, spec = finger_case
-    est = ch.Estimator("finger", model, spec, (0.02,))
+    est = ch.Estimator(small_finger_dev, model, spec, (0.02,))
     hi = spec.upper[0]
     # sensor noise at the ends of the range is clipped into it ...
     np.testing.assert_allclose(ch.measured_pressure(est, [-10.0, 0.5 * hi, hi + 5.0]), [0.0, 0.5 * hi, hi])

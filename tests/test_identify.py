@@ -17,6 +17,7 @@ from calibration import identify as idf
 from calibration import regressors as rg
 from calibration.frames import Frames, nominal_shape_vector
 from fem_jax import devices as dv
+from fem_jax import parametric as pm
 from fem_jax.inverse import readout
 from fem_jax.model import effector_positions, full_displacement, make_params
 from fem_jax.solver import equilibrium
@@ -28,29 +29,31 @@ def test_nominal_shape_vector_matches_the_model(strip):
     """From the marker positions of a bent strip, the shape vector reproduces the model's own
     sensor-point angles (the markers sit over the sensor points)."""
     f = np.zeros(len(strip.static.pad_names))
-    f[-1] = 0.5 * dv.strip_nominal_force()
-    res = equilibrium(strip, make_params(strip, forces=f, **dv.STRIP_MATERIAL))
+    dev = dv.load("strip")
+    f[-1] = 0.5 * pm.strip_nominal_force()
+    res = equilibrium(strip, dv.device_params(strip, dev, forces=f))
     U = full_displacement(strip, res.u)
     markers = np.asarray(effector_positions(strip, U, "markers"))[:, (0, 2)]
-    angles = nominal_shape_vector("strip", markers[None])[0]
-    true = np.asarray(readout(strip, dv.strip_spec(strip, make_params(strip, **dv.STRIP_MATERIAL)), U))
+    angles = nominal_shape_vector(dev, markers[None])[0]
+    true = np.asarray(readout(strip, dv.device_spec(strip, dev, dv.device_params(strip, dev)), U))
     assert np.max(np.abs(angles - true)) < 0.02 * np.max(np.abs(true))
 
 
 def test_strip_E_and_force_scale_trade_off_exactly(strip):
-    est = ch.Estimator("strip", strip, None)
-    f = np.linspace(0.2, 1.0, len(strip.static.pad_names)) * dv.strip_nominal_force() / 3
+    est = ch.Estimator(dv.load("strip"), strip, None)
+    f = np.linspace(0.2, 1.0, len(strip.static.pad_names)) * pm.strip_nominal_force() / 3
     a, b = idf.strip_invariance_markers(est, f, 30e6, 1.7)
     assert np.max(np.abs(a - b)) < 1e-9 * np.max(np.abs(a))
     a2, _ = idf.strip_invariance_markers(est, f, 1.7 * 30e6, 1.0)  # E alone does change them
     assert np.max(np.abs(a2 - a)) > 1e-4
 
 
-def _small_finger_data(model, n_sweep=6, n_val=4, seed=0):
-    """RigData of the small finger made by the model at E_TRUE: a pressure sweep and an arm
-    session at the pad (pressure 15 kPa), resistances an invertible map of the shape vector."""
-    spec = dv.finger_spec(model, make_params(model, E=E_TRUE), pad=model.static.pad_names[0])
-    est = ch.Estimator("finger", model, spec, (0.02,))
+def _small_finger_data(model, dev, n_sweep=6, n_val=4, seed=0):
+    """RigData of the small finger (its model and Device) made by the model at E_TRUE: a pressure
+    sweep and an arm session at the pad (pressure 15 kPa), resistances an invertible map of the
+    shape vector."""
+    spec = dv.device_spec(model, dev, dv.device_params(model, dev, E=E_TRUE), pads=model.static.pad_names[0])
+    est = ch.Estimator(dev, model, spec, (0.02,))
     rng = np.random.default_rng(seed)
 
     def frames(pressures, forces):
@@ -68,7 +71,7 @@ def _small_finger_data(model, n_sweep=6, n_val=4, seed=0):
     val, y_val = frames(np.full(n_val, 15e3), np.linspace(0.5, 2.0, n_val))
     B = rng.normal(size=(8, y_val.shape[1]))
     to_R = lambda y: 1e4 * np.exp(0.5 * np.tanh((y - y_sweep[0]) / 1e-3) @ B.T)
-    data = idf.RigData("finger", {"sweep": sweep, "val": val, "train": sweep},
+    data = idf.RigData(dev, {"sweep": sweep, "val": val, "train": sweep},
                        {"sweep": y_sweep, "val": y_val, "train": y_sweep},
                        {"sweep": to_R(y_sweep), "val": to_R(y_val), "train": to_R(y_sweep)},
                        {"sweep": np.arange(n_sweep), "val": np.arange(n_val), "train": np.arange(n_sweep)})
@@ -79,8 +82,8 @@ def _small_finger_data(model, n_sweep=6, n_val=4, seed=0):
 
 
 @pytest.fixture(scope="module")
-def finger_setup(small_finger):
-    return _small_finger_data(small_finger)
+def finger_setup(small_finger, small_finger_dev):
+    return _small_finger_data(small_finger, small_finger_dev)
 
 
 def test_joint_loss_gradient_matches_finite_differences(finger_setup):

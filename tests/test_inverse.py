@@ -9,13 +9,14 @@ import pytest
 
 import fem_jax as fj
 from fem_jax import devices as dv
+from fem_jax import parametric as pm
 from fem_jax import inverse as inv
 
 
 @pytest.fixture(scope="module")
-def finger_case(small_finger):
+def finger_case(small_finger, small_finger_dev):
     p = fj.make_params(small_finger, E=1.37e6, nu=0.45)
-    spec = dv.finger_spec(small_finger, p, pad="x20mm")
+    spec = dv.device_spec(small_finger, small_finger_dev, p, pads="x20mm")
     return small_finger, p, spec
 
 
@@ -44,13 +45,13 @@ def test_force_bound_is_never_violated(finger_case):
     model, p, spec = finger_case
     # a shape that needs more force than allowed: the force stops at its bound, and the
     # residual it leaves is far above the readout noise -- a poor fit, not an estimate
-    U = _forward(model, p._replace(pressure=jnp.asarray(5e3), forces=jnp.array([2.0 * dv.FINGER_MAX_FORCE])))
+    U = _forward(model, p._replace(pressure=jnp.asarray(5e3), forces=jnp.array([2.0 * pm.FINGER_MAX_FORCE])))
     for qp in ("clarabel", "jax"):
         s = dataclasses.replace(spec, qp=qp)
         est = inv.estimate(model, s, p, inv.readout(model, s, U), [5e3])
         assert int(est.status) == inv.Status.POOR_FIT
-        assert float(est.lam[1]) <= dv.FINGER_MAX_FORCE + 1e-9
-        assert np.isclose(float(est.lam[1]), dv.FINGER_MAX_FORCE, rtol=1e-6)
+        assert float(est.lam[1]) <= pm.FINGER_MAX_FORCE + 1e-9
+        assert np.isclose(float(est.lam[1]), pm.FINGER_MAX_FORCE, rtol=1e-6)
         assert float(est.lam[0]) == 5e3
 
 
@@ -124,13 +125,14 @@ def test_strip_round_trip_with_forces_off_the_estimator_pads():
     the sensed angles, the moment along the sensed part and the resultant force; the tip error
     (beyond the sensor, carried by the mechanics) is reported by bench_estimate, bounded here."""
     from fem_jax.model import Pad
-    g = dv.StripGeometry()
+    dev, g = dv.load("strip"), pm.StripGeometry()
     extra = (Pad("t50mm", (0.050, g.width / 2, 0.0), (0.0, 0.0, -1.0), g.pad_radius),
              Pad("t100mm", (0.100, g.width / 2, 0.0), (0.0, 0.0, -1.0), g.pad_radius))
-    model = fj.build_model(dv.strip_mesh(max_cell=(0.010, 0.005, 0.002), min_cell=None), "neo_hookean", pads=dv.strip_pads(g) + extra)
-    p = fj.make_params(model, **dv.STRIP_MATERIAL)
-    six = tuple(n for n in model.static.pad_names if n.startswith("f"))
-    spec = dv.strip_spec(model, p, pads=six)
+    model = fj.build_model(dv.device_mesh(dev, max_cell=(0.010, 0.005, 0.002), min_cell=None), dev.material.law,
+                           pads=dev.pads + extra)
+    p = dv.device_params(model, dev)
+    six = dev.pad_names  # the paper's six
+    spec = dv.device_spec(model, dev, p, pads=six)
     f_true = {"t50mm": -0.03, "t100mm": 0.02}  # [N] along each pad's direction (+z here)
     forces = np.zeros(len(model.static.pad_names))
     for name, f in f_true.items():
@@ -144,7 +146,7 @@ def test_strip_round_trip_with_forces_off_the_estimator_pads():
     assert np.linalg.norm(np.asarray(est.effector_residual)) < 0.02 * np.linalg.norm(np.asarray(target))
     # the bending moment carried by each sensed 10 mm segment (mean over it, dead loads at
     # their reference lever arms) and the resultant force: what the sensed curvature fixes
-    x_of = {pd.name: pd.centre[0] for pd in dv.strip_pads(g) + extra}
+    x_of = {pd.name: pd.centre[0] for pd in dev.pads + extra}
     dz_of = {name: float(model.pad_dirs[i, 2]) for i, name in enumerate(model.static.pad_names)}
     xs = np.linspace(0.0, g.sensor_length, 801)
 

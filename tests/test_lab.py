@@ -132,7 +132,7 @@ def test_clamp_compliance_is_a_rigid_turn():
     b = _rec("strip_clamp_compliance", "train").streams["camera"]["markers_px"]
     d = np.linalg.norm(b - a, axis=-1)  # (n, markers)
     k = np.argmax(d[:, -1])
-    x = dv.strip_mesh().point_sets["markers"][:, 0]
+    x = dv.load("strip").point_sets["markers"][:, 0]
     slope = np.polyfit(x, d[k], 1)
     fit = np.polyval(slope, x)
     assert d[k, -1] > 2.0 and np.max(np.abs(fit - d[k])) < 0.15 * d[k, -1]

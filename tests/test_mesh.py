@@ -4,6 +4,7 @@ import pytest
 
 import fem_jax as fj
 from fem_jax import devices as dv
+from fem_jax import parametric as pm
 from fem_jax.mesh import MeshError, boxes_to_stl, check_closed, mesh_from_stl
 from fem_jax.element import barycentric_gradients
 
@@ -13,9 +14,8 @@ def _volume(mesh):
 
 
 def test_strip_stl_mesh_volume_and_sets(tmp_path):
-    g = dv.StripGeometry()
-    path = dv.write_strip_stl(g, tmp_path / "strip.stl")
-    mesh = dv.strip_mesh(stl=path)
+    g = pm.StripGeometry()
+    mesh = dv.device_mesh(dv.load(pm.write_strip_device(g, tmp_path)))
     assert np.isclose(_volume(mesh), g.length * g.width * g.thickness, rtol=1e-9)
     q = fj.check_mesh(mesh)
     assert q["min_scaled_volume"] > 0.005  # 1 x 10 x 2 mm cells at the clamp: 0.0088 (degenerate: 0)
@@ -24,13 +24,13 @@ def test_strip_stl_mesh_volume_and_sets(tmp_path):
 
 
 def test_finger_chamber_is_closed_and_has_the_cavity_volume(tmp_path):
-    g = dv.FingerGeometry()
-    mesh = dv.finger_mesh(max_cell=(0.012, 0.009, 0.0105), stl=dv.write_finger_stl(g, tmp_path / "f.stl"))
+    g = pm.FingerGeometry()
+    mesh = dv.device_mesh(dv.load(pm.write_finger_device(g, tmp_path)), max_cell=(0.012, 0.009, 0.0105))
     check_closed(mesh.face_sets["chamber"], "chamber")
     model = fj.build_model(mesh, "linear", constraint_EA=g.layer_EA)
     cavity = (g.length - 2 * g.end_wall) * (g.width - 2 * g.side_wall) * (g.height - g.roof - g.base_thickness)
     assert np.isclose(float(model.chamber_v0), cavity, rtol=1e-9)  # normals out of the cavity
-    xs, ys, zs, solid = dv._finger_occupancy(g)
+    xs, ys, zs, solid = pm._finger_occupancy(g)
     cell_vol = np.einsum("i,j,k->ijk", np.diff(xs), np.diff(ys), np.diff(zs))
     assert np.isclose(_volume(mesh), cell_vol[solid].sum(), rtol=1e-9)
     layer = mesh.nodes[mesh.node_sets["constraint_layer"]]
@@ -116,8 +116,7 @@ def test_graded_subdivision_one_sided():
 
 
 def test_strip_mesh_is_graded_towards_the_clamp():
-    from fem_jax import devices as dv
-    mesh = dv.strip_mesh(max_cell=(0.006, 0.010, 0.002), min_cell=0.001)
+    mesh = dv.device_mesh(dv.load("strip"), max_cell=(0.006, 0.010, 0.002), min_cell=0.001)
     x = np.unique(np.round(mesh.nodes[:, 0], 9))
     h = np.diff(x)  # TET10 nodes: two spacings per cell
     assert h[0] < 0.6e-3 and h[-1] > 2.5e-3

@@ -6,7 +6,7 @@ import pytest
 from scipy.integrate import solve_bvp
 
 import fem_jax as fj
-from fem_jax import devices as dv
+from fem_jax import parametric as pm
 
 TIGHT = fj.NewtonOptions(rtol=1e-13, stall_rtol=1e-7)
 
@@ -142,7 +142,7 @@ def test_large_deflection_cantilever_matches_elastica(material):
 
 def test_constraint_layer_keeps_its_length(small_finger):
     # the nominal load: DESIGN.md's 1.8 kPa (x the pressure scale) plus 5 N
-    p = fj.make_params(small_finger, E=1.37e6, pressure=dv.FINGER_NOMINAL_PRESSURE, forces=[5.0])
+    p = fj.make_params(small_finger, E=1.37e6, pressure=pm.FINGER_NOMINAL_PRESSURE, forces=[5.0])
     res, U = fj.solve_full(small_finger, p)
     assert bool(res.converged)
     assert float(fj.constraint_length_error(small_finger, U)) < 1e-3

@@ -9,14 +9,14 @@ import fem_jax as fj
 from fem_jax import devices as dv
 from fem_jax import linsolve
 
-CELL, GEOMETRY = (0.03, 0.012, 0.012), dv.FingerGeometry(length=0.03)
+CELL = (0.03, 0.012, 0.012)  # the finger, coarse: test cost
 
 
 @pytest.fixture(scope="module")
 def loaded_state():
     """A Neo-Hookean equilibrium under pressure and a pad force: away from rest, so geometric
     and follower-pressure terms matter."""
-    model = dv.finger_model("neo_hookean", max_cell=CELL, g=GEOMETRY)
+    model = dv.device_model(dv.load("finger"), "neo_hookean", max_cell=CELL)
     params = fj.make_params(model, E=1.4e6, nu=0.45, pressure=2e4, forces=[0.0, 2.0, 0.0, 0.0])
     res = fj.equilibrium(model, params)
     assert bool(res.converged)
@@ -26,7 +26,7 @@ def loaded_state():
 @pytest.mark.parametrize("material", ["neo_hookean", "corotational", "linear"])
 def test_tangent_is_jacobian_of_residual(material, loaded_state):
     params, u = loaded_state
-    model = dv.finger_model(material, max_cell=CELL, g=GEOMETRY)
+    model = dv.device_model(dv.load("finger"), material, max_cell=CELL)
     K = linsolve.csc_matrix(model.static, np.asarray(fj.tangent_values(model, u, params))).toarray()
     J = np.asarray(jax.jacfwd(lambda w: fj.residual(model, w, params))(u))
     assert np.abs(K - J).max() <= 1e-9 * np.abs(J).max()

@@ -17,6 +17,7 @@ import jax
 import numpy as np
 
 from fem_jax import devices as dv
+from fem_jax import parametric as pm
 from fem_jax.model import effector_positions, full_displacement, make_params
 from fem_jax.solver import equilibrium
 
@@ -26,12 +27,13 @@ from . import twin as tw
 # the protocols' largest loads (protocols.py): strip, a push for 30 % tip deflection at the
 # estimator's 98 mm point; finger, the arm's largest push at its 80 mm point (the moment cap
 # FINGER_MAX_MOMENT) at the test pressure 12 kPa
-LARGEST = {"strip": dict(x=dv.strip_pads()[4].centre[0], pressure=0.0),
-           "finger": dict(x=0.080, force=pr.FINGER_MAX_MOMENT / 0.080, pressure=1.2e3 * dv.FINGER_PRESSURE_SCALE)}
+LARGEST = {"strip": dict(x=pm.strip_pad_positions()[4], pad="f4", pressure=0.0),
+           "finger": dict(x=0.080, pad="x80mm", force=pr.FINGER_MAX_MOMENT / 0.080,
+                          pressure=1.2e3 * pm.FINGER_PRESSURE_SCALE)}
 
 
 def _strip_force(x, E):
-    g = dv.StripGeometry()
+    g = pm.StripGeometry()
     EI = E * g.width * g.thickness ** 3 / 12
     return 0.3 * g.length * 6 * EI / (x ** 2 * (3 * g.length - x))
 
@@ -47,16 +49,16 @@ def twin_vs_estimator(rig: str) -> dict:
     hist = tw.solve_history(twin, load["pressure"] * ramp, (force * fr)[:, None] * tw.pad_shares(twin, [load["x"]]))
     tip_twin = tw.point_positions(twin, hist["U"][-1:].astype(float), twin.markers[-1:])[0, 0]
 
-    model = dv.strip_model() if rig == "strip" else dv.finger_model()
+    dev = dv.load(rig)
+    model = dv.device_model(dev)
     names = model.static.pad_names
-    pad = names[4] if rig == "strip" else "x80mm"
     f = np.zeros(len(names))
-    f[names.index(pad)] = force
+    f[names.index(load["pad"])] = force
     out = {"device": rig, "twin_dofs": int(twin.model.static.n_free), "estimator_dofs": int(model.static.n_free),
            "load": {"x_m": float(load["x"]), "force_n": float(force), "pressure_pa": float(load["pressure"])},
            "tip_displacement_twin_m": float(np.linalg.norm(tip_twin - twin.markers[-1]))}
     length = float(np.max(np.asarray(model.nodes)[:, 0]))
-    for label, E in (("truth_E", truth.E), ("estimator_default_E", (dv.STRIP_MATERIAL if rig == "strip" else dv.FINGER_MATERIAL)["E"])):
+    for label, E in (("truth_E", truth.E), ("estimator_default_E", dev.material.E)):
         p = make_params(model, E=E, nu=truth.nu, pressure=load["pressure"], forces=f)
         r = equilibrium(model, p)
         if not bool(r.converged):

@@ -27,11 +27,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from fem_jax import devices as dv
+from fem_jax import parametric as pm
 
 FINE_HZ = 200.0  # [Hz] the grid on which loads and instruments are computed
-STRIP_ESTIMATOR_POINTS = np.array([p.centre[0] for p in dv.strip_pads()])  # [m]
-FINGER_ARM_POINTS = np.array(dv.FingerGeometry().pad_positions)  # [m] the arm's known points
+STRIP_ESTIMATOR_POINTS = pm.strip_pad_positions()  # [m] the paper's six force points
+FINGER_ARM_POINTS = np.array(pm.FingerGeometry().pad_positions)  # [m] the arm's known points
 ARM_PHASES = (1.0, 3.0, 3.0, 1.0)  # [s] approach, ramp up, ramp down, retract
 FINGER_MAX_MOMENT = 0.12  # [N m] largest base moment of a push (see the module docstring)
 FINGER_MAX_FORCE = 5.0  # [N] the arm's range (DESIGN.md: 0-5 N)
@@ -90,7 +90,7 @@ def _pushes(t, rng, x_range, avoid, peak_fn, duration_range=(4.0, 8.0), overlap=
 
 
 def strip_session(duration: float, rng: np.random.Generator, E: float) -> LoadHistory:
-    g = dv.StripGeometry()
+    g = pm.StripGeometry()
     L = g.length
     EI = E * g.width * g.thickness ** 3 / 12
 
@@ -104,7 +104,7 @@ def strip_session(duration: float, rng: np.random.Generator, E: float) -> LoadHi
 
 
 def finger_session(session: str, duration: float, rng: np.random.Generator, contact_sigma: float = 0.0) -> LoadHistory:
-    scale = dv.FINGER_PRESSURE_SCALE
+    scale = pm.FINGER_PRESSURE_SCALE
     t = _grid(duration)
     if session == "sweep":
         period = duration / 2

@@ -27,7 +27,7 @@ from scipy.interpolate import CubicSpline
 
 from calibration import dataset as ds
 from calibration import tracker
-from fem_jax import devices as dv
+from fem_jax import parametric as pm
 
 from . import camera as cam_mod
 from . import instruments as ins
@@ -82,7 +82,7 @@ def session_loads(cfg: LabConfig, session: str, index: int) -> pr.LoadHistory:
     if cfg.on("contact_location") and h.arm_force is not None:  # only the arm has a nominal point
         h.x = h.x + _rng(cfg, "contact", index).normal(0.0, cfg.param("contact_location", "sigma_m"), len(h.x))
         # the arm cannot push beyond the body: at most to the twin's last contact point
-        h.x = np.clip(h.x, tw.PAD_X0, dv.FingerGeometry().length - tw.PAD_END_MARGIN)
+        h.x = np.clip(h.x, tw.PAD_X0, pm.FingerGeometry().length - tw.PAD_END_MARGIN)
     return h
 
 
@@ -133,7 +133,7 @@ def marker_reference(cfg: LabConfig, twin: tw.Twin) -> np.ndarray:
         lo = np.asarray(twin.model.nodes).min(0)
         m[:, 0] = np.clip(m[:, 0], lo[0] + 1e-4, hi[0] - 1e-9)
         # the finger's markers sit on its 3 mm base, the strip's on its 2 mm edge
-        top = dv.FingerGeometry().base_thickness if cfg.rig == "finger" else hi[2]
+        top = pm.FingerGeometry().base_thickness if cfg.rig == "finger" else hi[2]
         m[:, 2] = np.clip(m[:, 2], lo[2] + 1e-4, top - 1e-4)
     return m
 
@@ -190,7 +190,7 @@ def record_session(cfg: LabConfig, twin: tw.Twin, session: str, index: int, cam,
             streams["force"] = {"t": t_f, "force_n": f}
             meta_streams["force"] = ds.stream_meta("force", I["force"].rate_hz)
     protocol = "sweep" if session == "sweep" else ("arm" if loads.arm_force is not None else "hand")
-    meta = {"rig": cfg.rig, "session": session, "protocol": protocol, "duration_s": float(t[-1]),
+    meta = {"device": cfg.rig, "session": session, "protocol": protocol, "duration_s": float(t[-1]),
             "streams": meta_streams, "board": board, "contacts": loads.contacts,
             "pressure_nominal_pa": (float(loads.pressure[0]) if protocol == "arm" else None) if cfg.rig == "finger" else None}
     truth = {"keyframes": int(len(sol["t"])), "newton_iterations_median": float(np.median(sol["iterations"])),
@@ -239,7 +239,7 @@ def record(cfg: LabConfig, out: Path, name: str = "", progress: bool = True) -> 
              "camera_truth": asdict(cam),
              "sessions": session_truth, "wall_s": time.time() - t0}
     effects = ", ".join(cfg.effects) or "none"
-    ds.write_dataset(out, {"rig": cfg.rig, "description": f"synthetic {cfg.rig}, effects: {effects}, seed {cfg.seed}"},
+    ds.write_dataset(out, {"device": cfg.rig, "description": f"synthetic {cfg.rig}, effects: {effects}, seed {cfg.seed}"},
                      camera_calibration(cam, cfg), recordings, truth)
     return out
 

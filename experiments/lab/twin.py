@@ -1,7 +1,7 @@
 """The mechanical twin of both rigs: a finer mesh, a Yeoh law and physics the estimator lacks.
 
 The twin reuses fem_jax's solver (its Newton and elements are verified), but it is a different
-model from the estimator's (devices.strip_model / finger_model), on purpose:
+model from the estimator's (the device files meshes/strip.toml, finger.toml), on purpose:
 
 | | estimator | twin |
 |---|---|---|
@@ -38,6 +38,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from fem_jax import devices as dv
+from fem_jax import parametric as pm
 from fem_jax.materials import lame
 from fem_jax.mesh import embed_points, with_sets
 from fem_jax.model import Model, Pad, build_model, external_forces, full_displacement, make_params
@@ -121,13 +122,25 @@ class Twin:
     base: np.ndarray
 
 
+def _body_dir(stl_dir: Path | None) -> Path:
+    """Where the twin writes its body's surface and device file (from the parametric design,
+    never the shipped files): stl_dir, or a fresh temporary directory."""
+    if stl_dir is None:
+        import tempfile
+        return Path(tempfile.mkdtemp(prefix="fem_jax_twin_"))
+    Path(stl_dir).mkdir(parents=True, exist_ok=True)
+    return Path(stl_dir)
+
+
 def build_twin(truth: TwinTruth, stl_dir: Path | None = None) -> Twin:
-    """Mesh and assemble the twin of truth.rig ("strip" or "finger")."""
+    """Mesh and assemble the twin of truth.rig ("strip" or "finger") from its parametric design
+    (fem_jax.parametric), on the twin's own finer mesh; stl_dir: where its body files go."""
     rig = truth.rig
     law = Yeoh(truth.c2, truth.c3)
+    cells = dict(max_cell=TWIN_MAX_CELL[rig], min_cell=TWIN_MIN_CELL[rig], grade_at=None)
     if rig == "strip":
-        g = dv.StripGeometry()
-        mesh = dv.strip_mesh(TWIN_MAX_CELL[rig], g=g, min_cell=TWIN_MIN_CELL[rig])
+        g = pm.StripGeometry()
+        mesh = dv.device_mesh(dv.load(pm.write_strip_device(g, _body_dir(stl_dir), "strip_twin")), **cells)
         pad_x = np.arange(PAD_X0, g.length - truth.pad_radius + 1e-9, PAD_STEP)
         pads = tuple(Pad(f"p{k}", (x, g.width / 2, g.thickness), (0.0, 0.0, 1.0), truth.pad_radius)
                      for k, x in enumerate(pad_x))
@@ -135,14 +148,11 @@ def build_twin(truth: TwinTruth, stl_dir: Path | None = None) -> Twin:
         base = np.array([0.0, 0.0, g.thickness / 2])
         ea = 0.0
     elif rig == "finger":
-        g = dv.FingerGeometry()
+        g = pm.FingerGeometry()
         if truth.wall_scale != 1.0:
             g = replace(g, side_wall=g.side_wall * truth.wall_scale, roof=g.roof * truth.wall_scale)
-        stl = None
-        if truth.wall_scale != 1.0:  # a different body: its own STL, never the committed one
-            stl = Path(stl_dir or "/tmp") / f"finger_walls_{truth.wall_scale:.4f}.stl"
-            dv.write_finger_stl(g, stl)
-        mesh = dv.finger_mesh(TWIN_MAX_CELL[rig], g=g, stl=stl, min_cell=TWIN_MIN_CELL[rig])
+        name = f"finger_twin_walls_{truth.wall_scale:.4f}"
+        mesh = dv.device_mesh(dv.load(pm.write_finger_device(g, _body_dir(stl_dir), name)), **cells)
         pad_x = np.arange(PAD_X0, g.length - PAD_END_MARGIN + 1e-9, PAD_STEP)
         pads = tuple(Pad(f"p{k}", (x, g.width / 2, 0.0), (0.0, 0.0, -1.0), truth.pad_radius)
                      for k, x in enumerate(pad_x))
