@@ -160,7 +160,9 @@ def bench(device: str, repeats: int, reference: bool, jaxfem: bool, reduced: boo
                    discretization_err_pct=None if extrapolated is None else round(100 * abs(d0 - extrapolated) / extrapolated, 3))
     if reduced:
         row.update(_reduced_forward(device, model, params, res.u, repeats))
-    if device == "strip":
+    # experiments/jaxfem solves a clamped box under an end-face traction: the strip's case
+    box = np.isclose(float(jnp.sum(model.nodal_volume)), np.prod(np.ptp(np.asarray(model.nodes), axis=0)), rtol=1e-9)
+    if box and not model.chamber.shape[0]:
         ms, why = _jaxfem(model, params) if jaxfem else (None, "skipped (--skip-jaxfem)")
         row["jaxfem_forward_ms"] = ms
         if why:

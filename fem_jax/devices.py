@@ -55,18 +55,20 @@ class Material:
 class Device:
     """One device, as its description file says (SI units; see meshes/README.md).
 
-    mesh: {"surface": Path} (an STL meshed by the voxel mesher with element, max_cell (3,) [m],
-    min_cell [m] or None, grade_at per-axis coordinates or None) or {"file": Path, "units": m per
+    mesh: {"surface": Path, "element", "max_cell" (3,) [m], "min_cell" [m] or None, "grade_at"
+    per-axis coordinates or None} (an STL for the voxel mesher) or {"file": Path, "units": m per
     file unit} (a tetrahedral mesh). node_sets / face_sets: name -> selector dict; point_sets:
-    name -> (k, 3) [m]; pads: contact pads in Params.forces order; layer_EA [N]: the constraint
-    layer's axial stiffness (0: none); a pad is a model.Pad (centre, normal, radius) or, given
-    `face = {axis, at}` and `direction`, a model.FaceLoad (a uniform traction on that face).
-    pressure_range (lo, hi) [Pa] or None: the chamber pressure, a known (measured) actuation. contact_pads: the pads the estimator solves for; contact "all"
+    name -> (k, 3) [m]. pads: in Params.forces order, each a model.Pad (centre, normal, radius)
+    or a model.FaceLoad (a uniform traction on a face). layer_EA [N]: the constraint layer's
+    axial stiffness (0: none). pressure_range (lo, hi) [Pa] or None: the chamber pressure, a
+    known (measured) actuation. contact_pads: the pads the estimator solves for; contact "all"
     (every one each frame) or "one" (one contact per frame at a known pad, any of them);
-    force_range (lo, hi) [N] per pad. readout: the sensor's point set, its shape-vector kind
-    ("angles" [rad] in the x-z plane or "positions" [m]) and RMS noise per component, the
-    regulariser eps, calibration's regressor (REGRESSORS). nominal: the design load case ("pressure" [Pa], "forces" pad -> [N]).
-    reduced: keyword arguments of reduced.build_reduced for its training."""
+    force_range (lo, hi) [N] per pad. readout: the sensor's point set ("set"), its shape-vector
+    kind ("angles" [rad] in the x-z plane or "positions" [m]), RMS noise per component, the
+    regulariser eps and calibration's regressor (REGRESSORS). nominal: the design load case
+    ("pressure" [Pa], "forces" pad -> [N]). reduced: keyword arguments of
+    reduced.build_reduced. prescribed: node-set name -> displacement (3,) [m] those nodes are
+    held at (besides the clamp)."""
 
     id: str
     path: Path
@@ -84,6 +86,7 @@ class Device:
     readout: dict
     nominal: dict
     reduced: dict = field(default_factory=dict)
+    prescribed: dict = field(default_factory=dict)
 
     @property
     def pad_names(self) -> tuple:
@@ -286,8 +289,13 @@ def load(device: str | Path) -> Device:
     unknown = set(reduced) - {"n_samples", "pod_tol", "ecsw_tol", "fraction"}
     if unknown:
         raise DeviceError(f"{w}.reduced: unknown option(s) {sorted(unknown)}")
+    prescribed = {}
+    for name, d in _get(doc, "prescribed", w, dict, {}).items():
+        if name not in node_sets:
+            raise DeviceError(f"{w}.prescribed.{name}: not a node set {sorted(node_sets)}")
+        prescribed[name] = tuple(_vector(d, 3, f"{w}.prescribed.{name}"))
     return Device(dev_id, path, mesh, material, node_sets, face_sets, point_sets, tuple(pads), layer_EA,
-                  pressure_range, contact_pads, contact, force_range, readout, nominal, reduced)
+                  pressure_range, contact_pads, contact, force_range, readout, nominal, reduced, prescribed)
 
 
 def _check_node_selector(sel, where: str) -> None:
@@ -382,7 +390,7 @@ def device_model(dev: Device, material=None, **mesh_options) -> Model:
     """The device's Model: its mesh (mesh_options: see device_mesh), material law (or the given
     law, e.g. a MaterialLaw object), pads and constraint layer."""
     return build_model(device_mesh(dev, **mesh_options), material or dev.material.law, pads=dev.pads,
-                       constraint_EA=dev.layer_EA)
+                       constraint_EA=dev.layer_EA, prescribed=dev.prescribed)
 
 
 def device_params(model: Model, dev: Device, E=None, scale=1.0, pressure=0.0, forces=None, gravity=(0.0, 0.0, 0.0)) -> Params:

@@ -53,9 +53,11 @@ class Params(NamedTuple):
     density: jax.Array
 
 
-def make_params(model: "Model", E, nu=0.45, scale=1.0, pressure=0.0, forces=None,
-                gravity=(0.0, 0.0, 0.0), density=1100.0) -> Params:
-    """Params in float arrays; forces default to zeros (one per pad of the model)."""
+def make_params(model: "Model", E, nu, density, scale=1.0, pressure=0.0, forces=None,
+                gravity=(0.0, 0.0, 0.0)) -> Params:
+    """Params in float arrays: E [Pa], nu [-], density [kg/m^3] (no defaults: a material is
+    stated, never assumed; devices.device_params takes a device file's), scale [-], pressure
+    [Pa], forces (n_pads,) [N] (default zeros), gravity (3,) [m/s^2]."""
     n = len(model.static.pad_names)
     forces = jnp.zeros(n) if forces is None else jnp.asarray(forces, dtype=float)
     if forces.shape != (n,):
@@ -131,6 +133,7 @@ class Model:
     bars: jax.Array           # (n_bars, 2) constraint-layer segments
     bar_l0: jax.Array         # (n_bars,) rest lengths [m]
     bar_EA: jax.Array         # () axial stiffness of the layer [N]
+    u_fixed: jax.Array        # (n_nodes, 3) prescribed displacement of the held nodes [m] (zero: clamped)
     tet_map: jax.Array        # (n_el, (3 n_en)^2) position in CSC data (nnz = dropped)
     face_map: jax.Array       # (n_faces, 18^2)
     bar_map: jax.Array        # (n_bars, 6^2)
@@ -225,13 +228,16 @@ def _block_pairs(conn, dof_to_free, n_free):
 
 
 def build_model(mesh: Mesh, material="neo_hookean", pads: tuple = (),
-                constraint_EA: float = 0.0) -> Model:
+                constraint_EA: float = 0.0, prescribed: dict | None = None) -> Model:
     """Assemble the static model arrays of a checked mesh.
 
     mesh: with node set "clamped" (all components held) and/or symmetry sets fixed_x,
     fixed_y, fixed_z (one component held); optional face set "chamber", node set
     "constraint_layer" (ordered polyline, needs constraint_EA [N] > 0) and point sets
     (embedded effectors). pads: Pad or FaceLoad specs, in the order of Params.forces.
+    prescribed: node-set name -> displacement (3,) [m] those nodes are held at (all components;
+    a non-zero clamp: a displacement-driven test). Newton and load stepping ramp the loads in
+    Params, not these: they are imposed from the first iteration.
     """
     check_material(material)
     if not any(k in mesh.node_sets for k in ("clamped",) + SYMMETRY_SETS):
@@ -244,6 +250,17 @@ def build_model(mesh: Mesh, material="neo_hookean", pads: tuple = (),
 
     fixed = np.zeros(3 * n_nodes, bool)
     fixed[(3 * np.asarray(mesh.node_sets.get("clamped", []), int)[:, None] + np.arange(3)).ravel()] = True
+    u_fixed = np.zeros((n_nodes, 3))
+    for name, d in (prescribed or {}).items():
+        if name not in mesh.node_sets:
+            raise MeshError(f"mesh {mesh.name!r}: prescribed displacement on {name!r}, which is not a node set "
+                            f"{sorted(mesh.node_sets)}")
+        d = np.asarray(d, float)
+        if d.shape != (3,) or not np.all(np.isfinite(d)):
+            raise ValueError(f"prescribed displacement of {name!r} must be 3 finite numbers [m], got {d.tolist()}")
+        idx = np.asarray(mesh.node_sets[name], int)
+        fixed[(3 * idx[:, None] + np.arange(3)).ravel()] = True
+        u_fixed[idx] = d
     for axis, name in enumerate(SYMMETRY_SETS):  # symmetry planes: one component held
         fixed[3 * np.asarray(mesh.node_sets.get(name, []), int) + axis] = True
     free = np.flatnonzero(~fixed)
@@ -292,7 +309,7 @@ def build_model(mesh: Mesh, material="neo_hookean", pads: tuple = (),
         qweights=jnp.asarray(qw), free=jnp.asarray(free), pad_weights=jnp.asarray(pad_w),
         pad_dirs=jnp.asarray(pad_d), nodal_volume=jnp.asarray(nodal_volume),
         chamber=jnp.asarray(chamber), chamber_v0=jnp.asarray(0.0), bars=jnp.asarray(bars),
-        bar_l0=jnp.asarray(bar_l0), bar_EA=jnp.asarray(float(constraint_EA)),
+        bar_l0=jnp.asarray(bar_l0), bar_EA=jnp.asarray(float(constraint_EA)), u_fixed=jnp.asarray(u_fixed),
         tet_map=jnp.asarray(_block_map(mesh.cells, dof_to_free, keys, n_free)),
         face_map=jnp.asarray(_block_map(chamber, dof_to_free, keys, n_free) if len(chamber) else empty_map),
         bar_map=jnp.asarray(_block_map(bars, dof_to_free, keys, n_free) if len(bars) else empty_map),
@@ -306,9 +323,12 @@ def build_model(mesh: Mesh, material="neo_hookean", pads: tuple = (),
 
 
 def full_displacement(model: Model, u: jax.Array) -> jax.Array:
-    """(n_nodes, 3) displacement [m] from the free dof vector u (n_free,), zero where clamped."""
+    """(n_nodes, 3) displacement field U [m] from the free dof vector u (n_free,): the held
+    dofs at their prescribed values (zero where clamped). The public convention: lower-case u
+    is the free vector (energy, residual, tangent, equilibrium results), upper-case U the full
+    field (internal and external forces, effectors, strain energy); this is the one conversion."""
     n = model.nodes.shape[0]
-    return jnp.zeros(3 * n, u.dtype).at[model.free].set(u).reshape(n, 3)
+    return model.u_fixed.reshape(-1).astype(u.dtype).at[model.free].set(u).reshape(n, 3)
 
 
 def deformation_gradients(u_e, dNdX):
@@ -396,12 +416,17 @@ def _energy_without_body(model: Model, u: jax.Array, params: Params) -> jax.Arra
     return e
 
 
+def strain_energy(model: Model, U: jax.Array, params: Params) -> jax.Array:
+    """The body's elastic strain energy [J] at the displacement field U (n_nodes, 3) [m], scale
+    factor included (the chamber's and the layer's terms are in `energy`)."""
+    e = jax.vmap(_tet_energy, in_axes=(None, 0, 0, 0, None, None))(
+        model.static.material, U[model.cells], model.dNdX, model.qweights, params.E, params.nu)
+    return params.scale * jnp.sum(e)
+
+
 def energy(model: Model, u: jax.Array, params: Params) -> jax.Array:
     """Total potential energy Pi(u) [J] of the free dof vector u (n_free,) [m]."""
-    U = full_displacement(model, u)
-    e_body = jnp.sum(jax.vmap(_tet_energy, in_axes=(None, 0, 0, 0, None, None))(
-        model.static.material, U[model.cells], model.dNdX, model.qweights, params.E, params.nu))
-    return params.scale * e_body + _energy_without_body(model, u, params)
+    return strain_energy(model, full_displacement(model, u), params) + _energy_without_body(model, u, params)
 
 
 def internal_forces(model: Model, U: jax.Array, params: Params) -> jax.Array:

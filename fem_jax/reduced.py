@@ -327,6 +327,9 @@ def build_reduced(model: Model, spec: est.InverseSpec, params: Params, n_samples
     samples', are kept as the batched estimator's predictors (`with_predictors`): a quarter
     each in the box scaled by 1/8, 1/4, 1/2 and 1 about zero load (`predictor_samples`).
     """
+    if np.any(np.asarray(model.u_fixed) != 0):
+        raise ValueError("build_reduced: the model holds nodes at non-zero prescribed displacements, which the "
+                         "reduced basis (of the free dofs about zero) does not carry; use the full model")
     if samples is None:
         samples = sample_actuation(spec, n_samples, fraction, seed)
     samples = np.asarray(samples, float)

@@ -23,7 +23,7 @@ def test_reduced_chain_matches_the_full_chain(small_finger, small_finger_dev):
     targets = []
     for p, F in zip(pressures, forces):
         par = make_params(model, E=1.2 * mat.E, nu=mat.nu, scale=0.9, pressure=p,
-                          forces=np.array([F]))
+                          forces=np.array([F]), density=1100.0)
         targets.append(np.asarray(readout(model, spec, full_displacement(model, equilibrium(model, par).u))))
     pad_x = np.full(4, 0.02)
     F_red, m_red, st_red = ch.estimate_frames_reduced(est, red, mp, np.array(targets), pressures, pad_x)

@@ -271,3 +271,41 @@ def test_a_device_file_face_load_bends_the_paddle(tmp_path):
     assert bool(res.converged) and float(fj.effector_positions(model, U, "tip")[0, 2]) < 0.002 - 1e-3
     with pytest.raises(dv.DeviceError, match="is a face load, not a contact point"):
         dev.pad_position("end")
+
+
+def test_a_prescribed_displacement_stretches_a_bar_exactly():
+    """A bar clamped at x = 0 and held at x = L displaced by d along x (linear, nu = 0): the
+    uniform strain is exact on any mesh, so the reaction is E A d / L and the strain energy
+    E A d^2 / (2 L); a reduced model refuses the non-zero held dofs."""
+    L, a, d, E = 0.1, 0.01, 1e-4, 2e6
+    mesh = fj.box_mesh((L, a, a), (6, 2, 2), "TET10")
+    x = mesh.nodes[:, 0]
+    mesh = fj.with_sets(mesh, node_sets={"clamped": np.flatnonzero(x < 1e-12), "end": np.flatnonzero(x > L - 1e-12)})
+    model = fj.build_model(mesh, "linear", prescribed={"end": (d, 0.0, 0.0)})
+    p = fj.make_params(model, E=E, nu=0.0, density=1000.0)
+    res, U = fj.solve_full(model, p)
+    assert bool(res.converged)
+    np.testing.assert_allclose(np.asarray(U)[:, 0], d * x / L, atol=1e-12 * d)
+    reaction = float(jnp.sum(fj.internal_forces(model, U, p)[mesh.node_sets["end"], 0]))
+    np.testing.assert_allclose(reaction, E * a * a * d / L, rtol=1e-9)
+    np.testing.assert_allclose(float(fj.strain_energy(model, U, p)), E * a * a * d ** 2 / (2 * L), rtol=1e-9)
+    with pytest.raises(ValueError, match="non-zero prescribed displacements"):
+        rd.build_reduced(model, None, p)
+    with pytest.raises(MeshError, match="prescribed displacement on 'tip', which is not a node set"):
+        fj.build_model(mesh, "linear", prescribed={"tip": (d, 0.0, 0.0)})
+
+
+def test_a_device_file_prescribes_a_displacement(tmp_path):
+    path = _device_with(tmp_path, 'clamped = { plane = { axis = "x", at = 0.0 } }',
+                        'clamped = { plane = { axis = "x", at = 0.0 } }\nend = { plane = { axis = "x", at = 0.07 } }'
+                        '\n\n[prescribed]\nend = [0.0, 0.0, -0.002]')
+    dev = dv.load(path)
+    model = dv.device_model(dev)
+    res, U = fj.solve_full(model, dv.device_params(model, dev))
+    assert bool(res.converged)
+    held = np.asarray(U)[model.static.mesh.node_sets["end"]]
+    np.testing.assert_allclose(held, np.broadcast_to([0.0, 0.0, -0.002], held.shape), atol=1e-15)
+    assert float(fj.effector_positions(model, U, "markers")[3, 2]) < 0.002 - 1e-4  # the arm follows its end
+    bad = _device_with(tmp_path, "[reduced]\n", '[prescribed]\nnowhere = [0.0, 0.0, 1.0]\n\n[reduced]\n', stl=False)
+    with pytest.raises(dv.DeviceError, match=r"paddle\.toml\.prescribed\.nowhere: not a node set"):
+        dv.load(bad)

@@ -19,7 +19,7 @@ from fem_jax.mesh import MeshError, check_mesh
 
 @pytest.fixture(scope="module")
 def finger_case(small_finger, small_finger_dev):
-    p = fj.make_params(small_finger, E=1.37e6, nu=0.45)
+    p = fj.make_params(small_finger, E=1.37e6, nu=0.45, density=1100.0)
     spec = dv.device_spec(small_finger, small_finger_dev, p, pads="x20mm")
     return small_finger, p, spec
 
@@ -103,7 +103,7 @@ def test_malformed_inputs_name_the_problem(finger_case, strip):
         inv.estimate(model, spec, p, np.zeros(m), None)
     with pytest.raises(ValueError, match="previous must be an EstimateResult"):
         inv.estimate(model, spec, p, np.zeros(m), [1e3], previous=(np.zeros(3), np.zeros(2)))
-    ps = fj.make_params(strip, E=30e6, nu=0.45)
+    ps = fj.make_params(strip, E=30e6, nu=0.45, density=1100.0)
     other = inv.estimate(strip, dv.device_spec(strip, dv.load("strip"), ps), ps, np.zeros(len(strip.static.mesh.point_sets["sensor"])))
     with pytest.raises(ValueError, match="previous is from another model"):
         inv.estimate(model, spec, p, np.zeros(m), [1e3], previous=other)

@@ -32,9 +32,9 @@ def beam():
     return _cantilever()
 
 
-def _load(model, alpha, nu=0.45, **kw):
+def _load(model, alpha, nu=0.45, density=1100.0, **kw):
     """Params of a tip load P with P L^2 / EI = alpha."""
-    return fj.make_params(model, E=E, nu=nu, forces=[alpha * EI / L ** 2], **kw)
+    return fj.make_params(model, E=E, nu=nu, density=density, forces=[alpha * EI / L ** 2], **kw)
 
 
 @pytest.mark.parametrize("field, value, words", [
@@ -93,7 +93,7 @@ mesh = fj.with_sets(mesh, node_sets={"clamped": np.flatnonzero(mesh.nodes[:, 0] 
 pad = fj.Pad("end", (0.1, 0.005, 0.005), (1.0, 0.0, 0.0), radius=0.004, direction=(0.0, 0.0, -1.0))
 model = fj.build_model(mesh, "linear", pads=(pad,))
 try:
-    res = fj.equilibrium(model, fj.make_params(model, E=1e6, nu=0.3, forces=[1e-3]))
+    res = fj.equilibrium(model, fj.make_params(model, E=1e6, nu=0.3, forces=[1e-3], density=1100.0))
     print("SOLVED converged", bool(res.converged), "residual", float(res.residual_norm))
 except ValueError as err:
     print("REFUSED", err)

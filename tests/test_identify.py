@@ -59,7 +59,7 @@ def _small_finger_data(model, dev, n_sweep=6, n_val=4, seed=0):
     def frames(pressures, forces):
         M, Y = [], []
         for p, F in zip(pressures, forces):
-            par = make_params(model, E=E_TRUE, pressure=p, forces=np.array([F]))
+            par = make_params(model, E=E_TRUE, pressure=p, forces=np.array([F]), nu=0.45, density=1100.0)
             U = full_displacement(model, equilibrium(model, par).u)
             M.append(np.asarray(effector_positions(model, U, "markers"))[:, (0, 2)])
             Y.append(np.asarray(readout(model, spec, U)))

@@ -15,7 +15,7 @@ from fem_jax import inverse as inv
 
 @pytest.fixture(scope="module")
 def finger_case(small_finger, small_finger_dev):
-    p = fj.make_params(small_finger, E=1.37e6, nu=0.45)
+    p = fj.make_params(small_finger, E=1.37e6, nu=0.45, density=1100.0)
     spec = dv.device_spec(small_finger, small_finger_dev, p, pads="x20mm")
     return small_finger, p, spec
 

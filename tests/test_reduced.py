@@ -15,7 +15,7 @@ from fem_jax import reduced as rd
 
 @pytest.fixture(scope="module")
 def finger_rom(small_finger, small_finger_dev):
-    p = fj.make_params(small_finger, E=1.37e6, nu=0.45)
+    p = fj.make_params(small_finger, E=1.37e6, nu=0.45, density=1100.0)
     spec = dv.device_spec(small_finger, small_finger_dev, p, pads="x20mm", qp="jax")
     rm = rd.build_reduced(small_finger, spec, p, n_samples=12, pod_tol=1e-5, ecsw_tol=1e-4, progress=False)
     return small_finger, p, spec, rm

@@ -62,7 +62,7 @@ def test_finger_gradients_match_central_differences(small_finger):
 
 
 def test_no_recompilation_when_parameters_change(strip):
-    p = fj.make_params(strip, E=30e6, forces=np.r_[np.zeros(5), 1e-3])
+    p = fj.make_params(strip, E=30e6, forces=np.r_[np.zeros(5), 1e-3], nu=0.45, density=1100.0)
     fj.equilibrium(strip, p)
     size = fj.solver._equilibrium_jit._cache_size()
     for E, nu, f in [(20e6, 0.4, 2e-3), (45e6, 0.3, -1e-3)]:
@@ -78,16 +78,16 @@ def test_rigid_motion_gives_zero_internal_force(strip):
     U = jnp.asarray(X @ R.T - X + np.array([0.01, -0.02, 0.03]))
     for material in ["corotational", "neo_hookean"]:
         m = fj.build_model(strip.static.mesh, material)
-        p = fj.make_params(m, E=30e6)
+        p = fj.make_params(m, E=30e6, nu=0.45, density=1100.0)
         f = fj.internal_forces(m, U, p)
         f_scale = float(jnp.abs(fj.internal_forces(m, 1e-3 * U, p)).max())  # a strained reference
         assert float(jnp.abs(f).max()) < 1e-9 * max(f_scale, 1.0) + 1e-9
     m = fj.build_model(strip.static.mesh, "linear")
-    assert float(jnp.abs(fj.internal_forces(m, U, fj.make_params(m, E=30e6))).max()) > 1.0
+    assert float(jnp.abs(fj.internal_forces(m, U, fj.make_params(m, E=30e6, nu=0.45, density=1100.0))).max()) > 1.0
 
 
 def test_non_convergence_is_reported(strip):
-    p = fj.make_params(strip, E=30e6, forces=np.r_[np.zeros(5), 1e3])  # absurd load: crushes the strip
+    p = fj.make_params(strip, E=30e6, forces=np.r_[np.zeros(5), 1e3], nu=0.45, density=1100.0)  # absurd load: crushes the strip
     res = fj.equilibrium(strip, p, options=fj.NewtonOptions(max_iters=6))
     assert not bool(res.converged)
     assert float(res.load_factor) < 1.0
@@ -109,7 +109,7 @@ def test_small_deflection_cantilever_matches_timoshenko_and_converges():
     errors = []
     for cells in [(5, 1, 1), (10, 2, 2)]:
         m = _cantilever(cells)
-        res, U = fj.solve_full(m, fj.make_params(m, E=E, nu=nu, forces=[P]))
+        res, U = fj.solve_full(m, fj.make_params(m, E=E, nu=nu, forces=[P], density=1100.0))
         w = -float(fj.effector_positions(m, U, "tip")[0, 2] - h / 2)
         errors.append(abs(w - ref) / ref)
     assert errors[-1] < 0.03 and errors[-1] < errors[0], errors
@@ -132,7 +132,7 @@ def test_large_deflection_cantilever_matches_elastica(material):
     I = b * h ** 3 / 12
     for alpha in (1.0, 3.0):
         P = alpha * E * I / L ** 2
-        res, U = fj.solve_full(m, fj.make_params(m, E=E, nu=0.0, forces=[P]))
+        res, U = fj.solve_full(m, fj.make_params(m, E=E, nu=0.0, forces=[P], density=1100.0))
         assert bool(res.converged)
         tip = fj.effector_positions(m, U, "tip")[0] - jnp.array([L, b / 2, h / 2])
         dx, dz = _elastica_tip(alpha)
@@ -142,7 +142,7 @@ def test_large_deflection_cantilever_matches_elastica(material):
 
 def test_constraint_layer_keeps_its_length(small_finger):
     # the nominal load: DESIGN.md's 1.8 kPa (x the pressure scale) plus 5 N
-    p = fj.make_params(small_finger, E=1.37e6, pressure=pm.FINGER_NOMINAL_PRESSURE, forces=[5.0])
+    p = fj.make_params(small_finger, E=1.37e6, pressure=pm.FINGER_NOMINAL_PRESSURE, forces=[5.0], nu=0.45, density=1100.0)
     res, U = fj.solve_full(small_finger, p)
     assert bool(res.converged)
     assert float(fj.constraint_length_error(small_finger, U)) < 1e-3
@@ -196,7 +196,7 @@ def test_pressurised_thick_sphere_matches_lame(material):
     for n_r, n_s in [(1, 2), (2, 4)]:
         model = fj.build_model(_sphere_octant_shell(a, b, n_r, n_s), material)
         assert np.isclose(float(model.chamber_v0), np.pi * a ** 3 / 6, rtol=1e-3)  # octant of the cavity
-        res, U = fj.solve_full(model, fj.make_params(model, E=E, nu=nu, pressure=p))
+        res, U = fj.solve_full(model, fj.make_params(model, E=E, nu=nu, pressure=p, density=1100.0))
         assert bool(res.converged)
         X = np.asarray(model.nodes)
         R = np.linalg.norm(X, axis=1)

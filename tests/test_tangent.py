@@ -17,7 +17,7 @@ def loaded_state():
     """A Neo-Hookean equilibrium under pressure and a pad force: away from rest, so geometric
     and follower-pressure terms matter."""
     model = dv.device_model(dv.load("finger"), "neo_hookean", max_cell=CELL)
-    params = fj.make_params(model, E=1.4e6, nu=0.45, pressure=2e4, forces=[0.0, 2.0, 0.0, 0.0])
+    params = fj.make_params(model, E=1.4e6, nu=0.45, pressure=2e4, forces=[0.0, 2.0, 0.0, 0.0], density=1100.0)
     res = fj.equilibrium(model, params)
     assert bool(res.converged)
     return params, res.u

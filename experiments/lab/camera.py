@@ -107,15 +107,21 @@ def default_camera(rig: str) -> CameraTruth:
       in radius. k1 = -0.21 (about -3 %, 12 px, at the corners).
     Both are mounted with a 1-2 deg error (the tracker must not assume a square-on view) and
     an off-centre principal point."""
-    if rig == "strip":
-        rvec, tvec = _mount((0.060, 0.0, 0.0), 0.280, (0.02, -0.03, 0.015))
-        return CameraTruth(fx=950.0, fy=951.0, cx=322.5, cy=238.0, dist=(-0.17, 0.09, 3e-4, -2e-4, -0.01),
-                           rvec=rvec, tvec=tvec)
-    if rig == "finger":
-        rvec, tvec = _mount((0.0425, 0.0, 0.0), 0.250, (-0.025, 0.02, -0.01))
-        return CameraTruth(fx=1000.0, fy=999.0, cx=317.0, cy=243.5, dist=(-0.21, 0.12, -2e-4, 4e-4, -0.02),
-                           rvec=rvec, tvec=tvec)
-    raise ValueError(f"rig must be 'strip' or 'finger', got {rig!r}")
+    if rig not in CAMERAS:
+        raise ValueError(f"rig must be one of {tuple(CAMERAS)}, got {rig!r}")
+    aim, distance, tilt, intrinsics = CAMERAS[rig]
+    rvec, tvec = _mount(aim, distance, tilt)
+    return CameraTruth(**intrinsics, rvec=rvec, tvec=tvec)
+
+
+# per rig (default_camera's docstring): the point aimed at [m], the distance [m], the mounting
+# error, and the intrinsics (fx, fy, cx, cy [px], distortion k1 k2 p1 p2 k3)
+CAMERAS = {
+    "strip": ((0.060, 0.0, 0.0), 0.280, (0.02, -0.03, 0.015),
+              dict(fx=950.0, fy=951.0, cx=322.5, cy=238.0, dist=(-0.17, 0.09, 3e-4, -2e-4, -0.01))),
+    "finger": ((0.0425, 0.0, 0.0), 0.250, (-0.025, 0.02, -0.01),
+               dict(fx=1000.0, fy=999.0, cx=317.0, cy=243.5, dist=(-0.21, 0.12, -2e-4, 4e-4, -0.02))),
+}
 
 
 # ---------------------------------------------------------------------------- projection

@@ -143,7 +143,7 @@ def _check_param(effect: str, name: str, value, source: str) -> None:
 
 def validate(cfg: LabConfig, source: str = "config") -> LabConfig:
     if cfg.rig not in APPLIES:
-        raise ConfigError(f"{source}: rig {cfg.rig!r} unknown; 'strip' or 'finger'")
+        raise ConfigError(f"{source}: rig {cfg.rig!r} unknown; the lab has {tuple(APPLIES)}")
     for e, params in cfg.effects.items():
         if e not in REALISTIC:
             raise ConfigError(f"{source}: unknown effect {e!r}; known: {EFFECTS}")

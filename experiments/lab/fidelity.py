@@ -18,7 +18,7 @@ import numpy as np
 
 from fem_jax import devices as dv
 from fem_jax import parametric as pm
-from fem_jax.model import effector_positions, full_displacement, make_params
+from fem_jax.model import effector_positions, full_displacement
 from fem_jax.solver import equilibrium
 
 from . import protocols as pr
@@ -59,7 +59,7 @@ def twin_vs_estimator(rig: str) -> dict:
            "tip_displacement_twin_m": float(np.linalg.norm(tip_twin - twin.markers[-1]))}
     length = float(np.max(np.asarray(model.nodes)[:, 0]))
     for label, E in (("truth_E", truth.E), ("estimator_default_E", dev.material.E)):
-        p = make_params(model, E=E, nu=truth.nu, pressure=load["pressure"], forces=f)
+        p = dv.device_params(model, dev, E=E, pressure=load["pressure"], forces=f)
         r = equilibrium(model, p)
         if not bool(r.converged):
             raise RuntimeError(f"estimator {rig}: the largest load did not converge")

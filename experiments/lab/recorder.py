@@ -27,7 +27,7 @@ from scipy.interpolate import CubicSpline
 
 from calibration import dataset as ds
 from calibration import tracker
-from fem_jax import parametric as pm
+from fem_jax import devices as dv
 
 from . import camera as cam_mod
 from . import instruments as ins
@@ -74,15 +74,21 @@ def _rng(cfg: LabConfig, *stream):
     return np.random.default_rng([cfg.seed] + [names.index(stream[0])] + list(stream[1:]))
 
 
+# each rig's protocol: (session, duration [s], rng) -> LoadHistory (protocols.py)
+SESSION_PROTOCOLS = {
+    "strip": lambda session, duration, rng: pr.strip_session(duration, rng, tw.TRUTH_DEFAULTS["strip"]["E"]),
+    "finger": pr.finger_session,
+}
+
+
 def session_loads(cfg: LabConfig, session: str, index: int) -> pr.LoadHistory:
     rng = _rng(cfg, "protocol", index)
-    if cfg.rig == "strip":
-        return pr.strip_session(cfg.sessions[session], rng, tw.TRUTH_DEFAULTS["strip"]["E"])
-    h = pr.finger_session(session, cfg.sessions[session], rng)
+    h = SESSION_PROTOCOLS[cfg.rig](session, cfg.sessions[session], rng)
     if cfg.on("contact_location") and h.arm_force is not None:  # only the arm has a nominal point
         h.x = h.x + _rng(cfg, "contact", index).normal(0.0, cfg.param("contact_location", "sigma_m"), len(h.x))
         # the arm cannot push beyond the body: at most to the twin's last contact point
-        h.x = np.clip(h.x, tw.PAD_X0, pm.FingerGeometry().length - tw.PAD_END_MARGIN)
+        tip = float(dv.load(cfg.rig).point_sets["tip"][0, 0])  # [m] the body's length
+        h.x = np.clip(h.x, tw.PAD_X0, tip - tw.PAD_END[cfg.rig](twin_truth(cfg)))
     return h
 
 
@@ -132,8 +138,9 @@ def marker_reference(cfg: LabConfig, twin: tw.Twin) -> np.ndarray:
         hi = np.asarray(twin.model.nodes).max(0)
         lo = np.asarray(twin.model.nodes).min(0)
         m[:, 0] = np.clip(m[:, 0], lo[0] + 1e-4, hi[0] - 1e-9)
-        # the finger's markers sit on its 3 mm base, the strip's on its 2 mm edge
-        top = pm.FingerGeometry().base_thickness if cfg.rig == "finger" else hi[2]
+        # the markers sit at mid-height of the face they are painted on (the finger's 3 mm
+        # base, the strip's 2 mm edge): they stay on it
+        top = 2 * float(np.max(twin.markers[:, 2]))
         m[:, 2] = np.clip(m[:, 2], lo[2] + 1e-4, top - 1e-4)
     return m
 
@@ -180,7 +187,8 @@ def record_session(cfg: LabConfig, twin: tw.Twin, session: str, index: int, cam,
     board = {"vcc_v": I["adc"].vcc, "r_ref_ohm": I["adc"].r_ref, "adc_bits": I["adc"].bits,
              "rate_hz": I["adc"].rate_hz, "divider": "sensor_low"}
     meta_streams = {"sensor": ds.stream_meta("sensor", I["adc"].rate_hz), "camera": ds.stream_meta("camera", CAMERA_HZ)}
-    if cfg.rig == "finger":
+    chamber = dv.load(cfg.rig).has_pressure  # a pressure sensor on a device with a chamber
+    if chamber:
         ps = I["pressure"]
         t_p, p = ps.record(t, loads.pressure, _rng(cfg, "pressure", index), clocks["pressure"])
         streams["pressure"] = {"t": t_p, "pressure_pa": p}
@@ -192,7 +200,7 @@ def record_session(cfg: LabConfig, twin: tw.Twin, session: str, index: int, cam,
     protocol = "sweep" if session == "sweep" else ("arm" if loads.arm_force is not None else "hand")
     meta = {"device": cfg.rig, "session": session, "protocol": protocol, "duration_s": float(t[-1]),
             "streams": meta_streams, "board": board, "contacts": loads.contacts,
-            "pressure_nominal_pa": (float(loads.pressure[0]) if protocol == "arm" else None) if cfg.rig == "finger" else None}
+            "pressure_nominal_pa": float(loads.pressure[0]) if chamber and protocol == "arm" else None}
     truth = {"keyframes": int(len(sol["t"])), "newton_iterations_median": float(np.median(sol["iterations"])),
              "contact_x_true_m": loads.x.tolist() if protocol == "arm" else None,
              "max_tip_displacement_m": float(np.max(np.linalg.norm(pos[:, len(markers_ref) - 1] - pos[0, len(markers_ref) - 1], axis=1)))}

@@ -122,6 +122,21 @@ class Twin:
     base: np.ndarray
 
 
+def _finger_design(truth: TwinTruth, directory: Path) -> Path:
+    g = pm.FingerGeometry()
+    if truth.wall_scale != 1.0:  # a different body: its own files, never the shipped ones
+        g = replace(g, side_wall=g.side_wall * truth.wall_scale, roof=g.roof * truth.wall_scale)
+    return pm.write_finger_device(g, directory, f"finger_twin_walls_{truth.wall_scale:.4f}")
+
+
+# each rig's body: its parametric design written as a device file (rig -> (truth, dir) -> .toml)
+DESIGNS = {"strip": lambda truth, d: pm.write_strip_device(pm.StripGeometry(), d, "strip_twin"),
+           "finger": _finger_design}
+# [m] how far the load-point grid stops short of the tip: the strip's pad fits on the body, the
+# finger's arm stops PAD_END_MARGIN short of its end wall
+PAD_END = {"strip": lambda truth: truth.pad_radius, "finger": lambda truth: PAD_END_MARGIN}
+
+
 def _body_dir(stl_dir: Path | None) -> Path:
     """Where the twin writes its body's surface and device file (from the parametric design,
     never the shipped files): stl_dir, or a fresh temporary directory."""
@@ -136,32 +151,22 @@ def build_twin(truth: TwinTruth, stl_dir: Path | None = None) -> Twin:
     """Mesh and assemble the twin of truth.rig ("strip" or "finger") from its parametric design
     (fem_jax.parametric), on the twin's own finer mesh; stl_dir: where its body files go."""
     rig = truth.rig
+    if rig not in DESIGNS:
+        raise ValueError(f"unknown rig {rig!r}; the lab has {tuple(DESIGNS)}")
+    dev = dv.load(DESIGNS[rig](truth, _body_dir(stl_dir)))
+    mesh = dv.device_mesh(dev, max_cell=TWIN_MAX_CELL[rig], min_cell=TWIN_MIN_CELL[rig], grade_at=None)
+    # the load-point grid on the face the device's pads sit on, pushing as they do; the taps
+    # along its sensor line; the base point at the markers' height at the clamp
+    face = dev.pads[0]
+    length = float(np.max(mesh.nodes[:, 0]))
+    pad_x = np.arange(PAD_X0, length - PAD_END[rig](truth) + 1e-9, PAD_STEP)
+    pads = tuple(Pad(f"p{k}", (x, face.centre[1], face.centre[2]), face.normal, truth.pad_radius)
+                 for k, x in enumerate(pad_x))
+    sensor = dev.point_sets[dev.readout["set"]]
+    taps = np.stack([SENSOR_TAPS, np.full(9, sensor[0, 1]), np.full(9, sensor[0, 2])], 1)
+    base = np.array([0.0, 0.0, dev.point_sets["markers"][0, 2]])
+    ea = truth.layer_EA if dev.layer_EA > 0 else 0.0
     law = Yeoh(truth.c2, truth.c3)
-    cells = dict(max_cell=TWIN_MAX_CELL[rig], min_cell=TWIN_MIN_CELL[rig], grade_at=None)
-    if rig == "strip":
-        g = pm.StripGeometry()
-        mesh = dv.device_mesh(dv.load(pm.write_strip_device(g, _body_dir(stl_dir), "strip_twin")), **cells)
-        pad_x = np.arange(PAD_X0, g.length - truth.pad_radius + 1e-9, PAD_STEP)
-        pads = tuple(Pad(f"p{k}", (x, g.width / 2, g.thickness), (0.0, 0.0, 1.0), truth.pad_radius)
-                     for k, x in enumerate(pad_x))
-        taps = np.stack([SENSOR_TAPS, np.full(9, g.width / 2), np.full(9, g.thickness / 2)], 1)
-        base = np.array([0.0, 0.0, g.thickness / 2])
-        ea = 0.0
-    elif rig == "finger":
-        g = pm.FingerGeometry()
-        if truth.wall_scale != 1.0:
-            g = replace(g, side_wall=g.side_wall * truth.wall_scale, roof=g.roof * truth.wall_scale)
-        name = f"finger_twin_walls_{truth.wall_scale:.4f}"
-        mesh = dv.device_mesh(dv.load(pm.write_finger_device(g, _body_dir(stl_dir), name)), **cells)
-        pad_x = np.arange(PAD_X0, g.length - PAD_END_MARGIN + 1e-9, PAD_STEP)
-        pads = tuple(Pad(f"p{k}", (x, g.width / 2, 0.0), (0.0, 0.0, -1.0), truth.pad_radius)
-                     for k, x in enumerate(pad_x))
-        y_line = mesh.point_sets["sensor"][0, 1]
-        taps = np.stack([SENSOR_TAPS, np.full(9, y_line), np.zeros(9)], 1)
-        base = np.array([0.0, 0.0, g.base_thickness / 2])
-        ea = truth.layer_EA
-    else:
-        raise ValueError(f"unknown rig {rig!r}; 'strip' or 'finger'")
     markers = np.asarray(mesh.point_sets["markers"])
     mesh = with_sets(mesh, point_sets={"taps": taps})
     model = build_model(mesh, law, pads=pads, constraint_EA=ea)
