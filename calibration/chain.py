@@ -234,6 +234,22 @@ def reduced_chain(est: Estimator, mp: ModelParams, progress: bool = False) -> Re
     return ReducedChain({x: (trim(rm), spec) for x, rm in zip(est.pad_x, rms)}, time.perf_counter() - t)
 
 
+def contact_groups(est: Estimator, red: ReducedChain, pad_x, n: int) -> list:
+    """The frames of each reduced problem: [(its contact point x [m] or None, frame indices)],
+    non-empty groups only, covering all n frames (pad_x (n,) [m]: each frame's contact point;
+    ignored unless the contact moves). ValueError naming the first frame at a point the chain
+    has no problem for."""
+    if not est.moving_contact:
+        return [(None, np.arange(n))]
+    pad_x = np.asarray(pad_x, float)
+    groups = [(x, np.flatnonzero(np.abs(pad_x - x) <= 1e-4)) for x in red.problems]
+    missing = np.setdiff1d(np.arange(n), np.concatenate([g for _, g in groups]))
+    if len(missing):
+        raise ValueError(f"{est.rig}: no reduced problem for the contact point of {len(missing)} frame(s), first "
+                         f"frame {missing[0]} at x = {1e3 * pad_x[missing[0]]:.1f} mm")
+    return [(x, g) for x, g in groups if len(g)]
+
+
 def estimate_frames_reduced(est: Estimator, red: ReducedChain, mp: ModelParams, targets, pressure, pad_x):
     """`estimate_frames` on the reduced chain, batched (every frame independent): force (n,) [N]
     (contact "all": NaN), markers (n, n_markers, 2) [m], status (n,) -- frames grouped by contact point."""
@@ -246,20 +262,7 @@ def estimate_frames_reduced(est: Estimator, red: ReducedChain, mp: ModelParams, 
     markers = np.zeros((n, est.model.effectors["markers"][0].shape[0], 2))
     if est.device.has_pressure:
         pressure = measured_pressure(est, pressure)
-    if not est.moving_contact:
-        groups = {None: np.arange(n)}
-    else:
-        pad_x = np.asarray(pad_x, float)
-        groups = {}
-        for x in red.problems:
-            groups[x] = np.flatnonzero(np.abs(pad_x - x) <= 1e-4)
-        missing = np.setdiff1d(np.arange(n), np.concatenate(list(groups.values())))
-        if len(missing):
-            raise ValueError(f"{est.rig}: no reduced problem for the contact point of {len(missing)} frame(s), first "
-                             f"frame {missing[0]} at x = {1e3 * pad_x[missing[0]]:.1f} mm")
-    for x, idx in groups.items():
-        if not len(idx):
-            continue
+    for x, idx in contact_groups(est, red, pad_x, n):
         rm, spec = red.problems[x]
         known = np.asarray(pressure)[idx, None] if est.device.has_pressure else None
         res = bt.estimate_batch(rm, spec, params, targets[idx], known)

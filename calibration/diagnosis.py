@@ -367,11 +367,6 @@ def make_context(est, red, reg, mp: ch.ModelParams, data: idf.RigData, cands=Non
     return Context(est, red, reg, jnp.stack([mp.log_E, mp.log_scale]), sessions, lay, spread, M0)
 
 
-def _groups(ctx: Context, s: Session, rows):
-    if not ctx.est.moving_contact:
-        return [(None, np.arange(len(rows)))]
-    pad_x = s.pad_x[rows]
-    return [(x, np.flatnonzero(np.abs(pad_x - x) <= 1e-4)) for x in ctx.red.problems]
 
 
 @partial(jax.jit, static_argnames=("spec",))
@@ -436,7 +431,7 @@ def evaluate(ctx: Context, phi, nuisance, name: str, jacobian: bool = True, use_
     known_dirs = [j for j in range(dk_all.shape[1]) if np.any(dk_all[:, j] != 0)]
     m_t = tg.shape[1]
     D = (m_t + len(moving) + len(known_dirs)) if jacobian else 0
-    groups = [(x, g) for x, g in _groups(ctx, s, rows) if len(g)]
+    groups = ch.contact_groups(ctx.est, ctx.red, s.pad_x[rows], len(rows))
     size = max(len(g) for _, g in groups)
     for x, g_true in groups:
         # every contact point's frames padded to the largest group's count (repeating its

@@ -380,12 +380,11 @@ def reduced_chain_terms(est: ch.Estimator, red: ch.ReducedChain, mp: ch.ModelPar
         return {}, {}
     f = data.frames["val"]
     params = ch.fem_params(est, mp)
-    pad_x = np.array(f.pads)[f.pad[frames]] if f.pads else None
-    groups = [(None, np.arange(len(frames)))] if pad_x is None else \
-        [(x, np.flatnonzero(np.abs(pad_x - x) <= 1e-4)) for x in red.problems]
-    groups = [(x, g) for x, g in groups if len(g)]
-    if pad_x is not None and sum(len(g) for _, g in groups) != len(frames):
-        raise FitError("joint loss: validation frames at a contact point the reduced chain has no problem for")
+    pad_x = np.array(f.pads)[f.pad[frames]] if f.pads else np.zeros(len(frames))
+    try:
+        groups = ch.contact_groups(est, red, pad_x, len(frames))
+    except ValueError as err:
+        raise FitError(f"joint loss, validation frames: {err}") from None
     size = max(len(g) for _, g in groups)
     n_ok = 0
     parts, failed = [], {}
@@ -394,7 +393,7 @@ def reduced_chain_terms(est: ch.Estimator, red: ch.ReducedChain, mp: ch.ModelPar
         rows = np.concatenate([g, np.repeat(g[:1], size - len(g))])  # padding: weight 0
         weight = jnp.asarray(np.arange(size) < len(g), float)
         k = frames[rows]
-        known = (np.zeros((size, 0)) if pad_x is None else ch.measured_pressure(est, f.pressure[k])[:, None])
+        known = ch.measured_pressure(est, f.pressure[k])[:, None] if est.device.has_pressure else np.zeros((size, 0))
         dist = np.linalg.norm(f.markers[k] - base_point(data.device), axis=-1)
         parts.append((rows, k, weight, known, dist, rm, spec))
     # the mean over converged frames needs their count first: statuses come from a forward pass
