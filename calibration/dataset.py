@@ -22,6 +22,7 @@ All quantities in SI units (s, Ω, V, N, Pa, Hz, m); camera coordinates in pixel
 
 from __future__ import annotations
 
+import binascii
 import dataclasses
 import errno
 import io
@@ -34,7 +35,7 @@ import shutil
 import stat
 import zipfile
 from pathlib import Path, PurePosixPath
-from typing import Any, Callable, Mapping
+from typing import Any, Callable, Mapping, NamedTuple
 
 import numpy as np
 
@@ -42,8 +43,8 @@ __all__ = [
     "CAMERA_FILE", "CLOCK_TOLERANCE_S", "DATASET_FORMAT", "MAX_GAP_INTERVALS", "PIXEL_MARGIN", "PLAUSIBLE",
     "PROTOCOLS", "RECORDING_FORMAT", "TRUTH_FILE", "UNITS",
     "Dataset", "DatasetError", "Recording", "SerialFormatError", "Stream",
-    "expected_streams", "format_sensor_line", "load_dataset", "load_recording",
-    "parse_sensor_line", "resistance_ohm", "stream_meta", "write_dataset", "write_recording",
+    "BoardLine", "LINE_KINDS", "crc16", "expected_streams", "format_board_line", "format_sensor_line", "load_dataset",
+    "load_recording", "parse_board_line", "parse_sensor_line", "resistance_ohm", "stream_meta", "write_dataset", "write_recording",
 ]
 
 DATASET_FORMAT = "fem_jax.dataset/2"
@@ -926,13 +927,31 @@ def write_dataset(path: str | Path, dataset_meta: Mapping[str, Any], camera: Map
 
 # ------------------------------------------------------------------------------ serial line of the board
 
+# version 1: "S,<t_us>,<c0>,...*<XX>", an XOR checksum (misses swapped characters and any even number of
+# identical flips); version 2: a sentence letter, "2", a sequence number and a CRC-16 (below)
 _SENSOR_LINE = re.compile(r"S((?:,[0-9]+)+)\*([0-9A-Fa-f]{2})", re.ASCII)
+_LINE_V2 = re.compile(r"([SP]2(?:,-?[0-9]+)+)\*([0-9A-Fa-f]{4})", re.ASCII)
 _T_US_DIGITS, _T_US_MAX = 20, 2 ** 64 - 1  # the board's 64-bit microsecond counter
-_COUNT_DIGITS, _COUNT_MAX = 10, 2 ** 32 - 1  # adc_bits <= 32
+_COUNT_DIGITS, _COUNT_MAX = 10, 2 ** 32 - 1  # adc_bits <= 32; also the 32-bit sequence counter
+_MPA_DIGITS, _MPA_MAX = 10, 2 ** 31 - 1  # a signed 32-bit pressure in mPa (+-2.1 MPa)
+LINE_KINDS = {"S": "sensor", "P": "pressure"}
+"""Sentence letter -> the stream its samples belong to."""
+
+
+class BoardLine(NamedTuple):
+    """One parsed board line. kind: "sensor" or "pressure"; version: 1 or 2; seq: the board's
+    per-sentence sample counter (version 2; None for version 1); t_s: board clock [s];
+    values: sensor (n_seg,) int64 ADC counts, pressure (1,) float64 [Pa]."""
+
+    kind: str
+    version: int
+    seq: int | None
+    t_s: float
+    values: np.ndarray
 
 
 def _max_line(n_seg: int) -> int:
-    """Longest line worth parsing [characters]: 8 segments make <= 60 bytes; anything over this bound
+    """Longest line worth parsing [characters]: 8 segments make <= 75 bytes; anything over this bound
     (n_seg fields of 10 digits, with room for a wrong field count) is not a board line."""
     return max(4096, 64 + 2 * 11 * n_seg)
 
@@ -949,66 +968,147 @@ def _xor(payload: str) -> int:
     return c
 
 
-def format_sensor_line(t_s: float, counts: Any) -> str:
-    """One sample as the sensor board sends it: `S,<t_us>,<c0>,...,<c_{n-1}>*<XX>\\n`.
+def crc16(payload: str) -> int:
+    """CRC-16/CCITT-FALSE (polynomial 0x1021, initial 0xFFFF, no reflection, no final XOR) of the
+    ASCII payload: it detects every error burst of <= 16 bits, so every swap of two adjacent
+    characters and every single corrupted character."""
+    return binascii.crc_hqx(payload.encode("ascii"), 0xFFFF)
 
-    t_s: board time [s] (≥ 0, sent as whole microseconds); counts: (n_seg,) non-negative integers.
-    XX is the XOR of the bytes strictly between 'S' and '*', two uppercase hex digits (as NMEA 0183).
-    """
+
+def _check_time(t_s: Any) -> int:
     if isinstance(t_s, bool) or not isinstance(t_s, (int, float, np.integer, np.floating)) \
             or not math.isfinite(t_s) or t_s < 0 or round(float(t_s) * 1e6) > _T_US_MAX:
-        raise SerialFormatError(f"sensor line: 't_s': expected a finite time >= 0 s that fits the board's "
+        raise SerialFormatError(f"board line: 't_s': expected a finite time >= 0 s that fits the board's "
                                 f"64-bit microsecond counter, got {t_s!r}")
+    return round(float(t_s) * 1e6)
+
+
+def _check_counts_out(counts: Any) -> np.ndarray:
     counts = np.asarray(counts)
     if counts.ndim != 1 or counts.size == 0 or counts.dtype.kind not in "iu" or (counts < 0).any() \
             or (counts > _COUNT_MAX).any():
-        raise SerialFormatError(f"sensor line: 'counts': expected (n_seg,) integers in [0, 2^32 - 1], got {counts!r}")
-    payload = "," + ",".join(str(int(v)) for v in (round(float(t_s) * 1e6), *counts))
+        raise SerialFormatError(f"board line: 'counts': expected (n_seg,) integers in [0, 2^32 - 1], got {counts!r}")
+    return counts
+
+
+def format_sensor_line(t_s: float, counts: Any) -> str:
+    """One sample in the board's version-1 line (legacy firmware): `S,<t_us>,<c0>,...,<c_{n-1}>*<XX>\\n`.
+
+    t_s: board time [s] (>= 0, sent as whole microseconds); counts: (n_seg,) non-negative integers.
+    XX is the XOR of the bytes strictly between 'S' and '*', two uppercase hex digits (as NMEA 0183).
+    New firmware sends version 2 (`format_board_line`).
+    """
+    t_us, counts = _check_time(t_s), _check_counts_out(counts)
+    payload = "," + ",".join(str(int(v)) for v in (t_us, *counts))
     return f"S{payload}*{_xor(payload):02X}\n"
 
 
-def parse_sensor_line(line: str | bytes, n_seg: int = 8) -> tuple[float, np.ndarray]:
-    """Parse one board line (see `format_sensor_line`) into (t_s [s], counts (n_seg,) int64).
+def format_board_line(kind: str, seq: int, t_s: float, values: Any) -> str:
+    """One sample in the board's version-2 line: `<L>2,<seq>,<t_us>,<v0>,...*<CCCC>\\n`.
 
-    line: str, or bytes/bytearray as pyserial's `readline` returns them (decoded as ASCII).
-    Accepts a trailing "\\n" or "\\r\\n" and nothing else around the line. Raises SerialFormatError
-    (never another exception, whatever the input) on a line that is not str or bytes, not ASCII or
-    too long, malformed, a bad checksum (checked before the field count, so a corrupted line reads
-    as corrupted), a field longer than its type allows (t_us: 20 digits < 2^64, a count: 10 digits
-    < 2^32) or a count of values other than n_seg.
+    kind: "sensor" (L = S; values (n_seg,) ADC counts) or "pressure" (L = P; values: one pressure
+    [Pa], sent as whole millipascals, signed); seq: the sentence's sample counter, 0 ... 2^32 - 1
+    (a gap in it is a lost line); t_s: board time [s]. CCCC: `crc16` of every byte before '*',
+    four uppercase hex digits.
+    """
+    letters = {v: k for k, v in LINE_KINDS.items()}
+    if kind not in letters:
+        raise SerialFormatError(f"board line: 'kind': expected one of {sorted(letters)}, got {kind!r}")
+    if isinstance(seq, bool) or not isinstance(seq, (int, np.integer)) or not 0 <= seq <= _COUNT_MAX:
+        raise SerialFormatError(f"board line: 'seq': expected an integer in [0, 2^32 - 1], got {seq!r}")
+    t_us = _check_time(t_s)
+    if kind == "sensor":
+        fields = [str(int(v)) for v in _check_counts_out(values)]
+    else:
+        p = np.asarray(values, float).reshape(-1)
+        if p.size != 1 or not np.isfinite(p[0]) or abs(round(p[0] * 1e3)) > _MPA_MAX:
+            raise SerialFormatError(f"board line: 'values': expected one finite pressure within +-2.1 MPa, "
+                                    f"got {values!r}")
+        fields = [str(int(round(p[0] * 1e3)))]
+    payload = f"{letters[kind]}2,{int(seq)},{t_us}," + ",".join(fields)
+    return f"{payload}*{crc16(payload):04X}\n"
+
+
+def _field_int(v: str, i: int, name: str, digits: int, limit: int, kind: str, what: str, shown: str,
+               signed=False) -> int:
+    """A decimal field bounded before int(): no 1 MB integer, no overflow."""
+    sign = signed and v.startswith("-")
+    body = v[1:] if sign else v
+    if not body or (v.startswith("-") and not signed):
+        raise SerialFormatError(f"board line {shown}: field {i} '{name}': {v!r} is not "
+                                f"{'an integer' if signed else 'an unsigned integer'}")
+    if len(body) > digits:
+        raise SerialFormatError(f"board line {shown}: field {i} '{name}': {len(body)} digits (at most {digits}: {kind})")
+    value = int(v)
+    if abs(value) > limit:
+        raise SerialFormatError(f"board line {shown}: field {i} '{name}': {v} does not fit {what}")
+    return value
+
+
+def parse_board_line(line: str | bytes, n_seg: int = 8) -> BoardLine:
+    """Parse one board line of either version (`format_board_line`, `format_sensor_line`).
+
+    line: str, or bytes/bytearray as read from the port (decoded as ASCII). Accepts a trailing
+    "\\n" or "\\r\\n" and nothing else around the line. Raises SerialFormatError (never another
+    exception, whatever the input) on a line that is not str or bytes, not ASCII or too long,
+    malformed, a bad checksum (checked before the field count, so a corrupted line reads as
+    corrupted), a field longer than its type allows (t_us: 20 digits < 2^64, a count or seq: 10
+    digits < 2^32, a pressure: 10 digits, |p| < 2^31 mPa) or a field count other than the
+    sentence's (sensor 1 + n_seg, or 2 + n_seg in version 2; pressure 3).
     """
     if isinstance(line, (bytes, bytearray)):
         try:
             line = bytes(line).decode("ascii")
         except UnicodeDecodeError as e:
-            raise SerialFormatError(f"sensor line {_excerpt(bytes(line))}: not ASCII: byte 0x{line[e.start]:02x} "
+            raise SerialFormatError(f"board line {_excerpt(bytes(line))}: not ASCII: byte 0x{line[e.start]:02x} "
                                     f"at index {e.start}") from None
     elif not isinstance(line, str):
-        raise SerialFormatError(f"sensor line: expected a str or bytes line, got {type(line).__name__}")
+        raise SerialFormatError(f"board line: expected a str or bytes line, got {type(line).__name__}")
     if len(line) > _max_line(n_seg):
-        raise SerialFormatError(f"sensor line {_excerpt(line)}: too long: {len(line)} characters "
+        raise SerialFormatError(f"board line {_excerpt(line)}: too long: {len(line)} characters "
                                 f"(at most {_max_line(n_seg)} for {n_seg} segments)")
     shown = _excerpt(line)
     body = line[:-2] if line.endswith("\r\n") else line[:-1] if line.endswith("\n") else line
-    m = _SENSOR_LINE.fullmatch(body)
-    if m is None:
-        raise SerialFormatError(f"sensor line {shown}: malformed (expected 'S,<t_us>,<c0>,...*<XX>')")
-    payload, checksum = m.groups()
-    if int(checksum, 16) != _xor(payload):
-        raise SerialFormatError(f"sensor line {shown}: bad checksum: line says {checksum.upper()}, "
-                                f"bytes give {_xor(payload):02X}")
-    fields = payload[1:].split(",")
-    for i, v in enumerate(fields):  # bounded before int(): no 1 MB integer, no overflow below
-        name, digits, limit, what = (("t_us", _T_US_DIGITS, _T_US_MAX, "the board's 64-bit microsecond counter")
-                                     if i == 0 else (f"c{i - 1}", _COUNT_DIGITS, _COUNT_MAX, "a 32-bit ADC count"))
-        if len(v) > digits:
-            kind = "a 64-bit counter" if i == 0 else "a 32-bit ADC"
-            raise SerialFormatError(f"sensor line {shown}: field {i} '{name}': {len(v)} digits "
-                                    f"(at most {digits}: {kind})")
-        if int(v) > limit:
-            raise SerialFormatError(f"sensor line {shown}: field {i} '{name}': {v} does not fit {what}")
-    values = [int(v) for v in fields]
-    if len(values) != 1 + n_seg:
-        raise SerialFormatError(f"sensor line {shown}: expected 1 + {n_seg} fields (t_us, counts), "
+    m2 = _LINE_V2.fullmatch(body)
+    m1 = None if m2 else _SENSOR_LINE.fullmatch(body)
+    if m1 is None and m2 is None:
+        raise SerialFormatError(f"board line {shown}: malformed (expected 'S2,<seq>,<t_us>,<c0>,...*<CCCC>', "
+                                f"'P2,<seq>,<t_us>,<p_mPa>*<CCCC>' or version 1 'S,<t_us>,<c0>,...*<XX>')")
+    payload, checksum = (m2 or m1).groups()
+    expected = crc16(payload) if m2 else _xor(payload)
+    if int(checksum, 16) != expected:
+        raise SerialFormatError(f"board line {shown}: bad checksum: line says {checksum.upper()}, "
+                                f"bytes give {expected:0{len(checksum)}X}")
+    kind = LINE_KINDS[payload[0]] if m2 else "sensor"
+    fields = payload[(3 if m2 else 1):].split(",")
+    lead = (["seq"] if m2 else []) + ["t_us"]
+    n_values = n_seg if kind == "sensor" else 1
+    values = []
+    for i, v in enumerate(fields):
+        if i < len(lead):
+            name = lead[i]
+            spec = (_T_US_DIGITS, _T_US_MAX, "a 64-bit counter", "the board's 64-bit microsecond counter") \
+                if name == "t_us" else (_COUNT_DIGITS, _COUNT_MAX, "a 32-bit counter", "the 32-bit sequence counter")
+            values.append(_field_int(v, i, name, *spec, shown))
+        elif kind == "sensor":
+            values.append(_field_int(v, i, f"c{i - len(lead)}", _COUNT_DIGITS, _COUNT_MAX, "a 32-bit ADC", "a 32-bit ADC count",
+                                     shown))
+        else:
+            values.append(_field_int(v, i, "p_mPa", _MPA_DIGITS, _MPA_MAX, "a signed 32-bit mPa", "a signed 32-bit mPa",
+                                     shown, signed=True))
+    if len(values) != len(lead) + n_values:
+        what = f"{' + '.join(lead)} + {n_values} {'counts' if kind == 'sensor' else 'pressure'}"
+        raise SerialFormatError(f"board line {shown}: expected {len(lead) + n_values} fields ({what}), "
                                 f"got {len(values)}")
-    return values[0] / 1e6, np.array(values[1:], dtype=np.int64)
+    head, vals = values[:len(lead)], values[len(lead):]
+    out = np.array(vals, dtype=np.int64) if kind == "sensor" else np.array(vals, float) / 1e3
+    return BoardLine(kind, 2 if m2 else 1, head[0] if m2 else None, head[-1] / 1e6, out)
+
+
+def parse_sensor_line(line: str | bytes, n_seg: int = 8) -> tuple[float, np.ndarray]:
+    """A sensor line of either version as (t_s [s], counts (n_seg,) int64); SerialFormatError as
+    `parse_board_line`, and for a line of another sentence."""
+    out = parse_board_line(line, n_seg)
+    if out.kind != "sensor":
+        raise SerialFormatError(f"board line {_excerpt(line)}: a {out.kind} sentence, not a sensor sample")
+    return out.t_s, out.values

@@ -353,12 +353,76 @@ def test_serial_line_round_trip():
         np.testing.assert_array_equal(back, c)
 
 
+def test_board_line_v2_round_trip_and_the_crc_catches_what_xor_misses():
+    rng = np.random.default_rng(1)
+    for _ in range(50):
+        seq, t_us, c = int(rng.integers(0, 2**32)), int(rng.integers(0, 2**40)), rng.integers(1, 4095, 8)
+        out = ds.parse_board_line(ds.format_board_line("sensor", seq, t_us / 1e6, c))
+        assert (out.kind, out.version, out.seq) == ("sensor", 2, seq) and round(out.t_s * 1e6) == t_us
+        np.testing.assert_array_equal(out.values, c)
+    for p in (-10.25, 0.0, 19999.999, 2.0e6):
+        out = ds.parse_board_line(ds.format_board_line("pressure", 3, 0.25, p).replace("\n", "\r\n"))
+        assert (out.kind, out.seq, out.t_s) == ("pressure", 3, 0.25) and out.values.tolist() == [round(p * 1e3) / 1e3]
+    # version 1 lines still parse, as sensor samples without a sequence number
+    v1 = ds.parse_board_line(ds.format_sensor_line(0.5, np.arange(1, 9)))
+    assert (v1.kind, v1.version, v1.seq, v1.t_s) == ("sensor", 1, None, 0.5)
+    # every swap of two adjacent different characters of the payload: XOR never sees it, the CRC always does
+    line1 = ds.format_sensor_line(1.234567, np.array([512, 498, 2040, 1111, 87, 3000, 4000, 9]))
+    line2 = ds.format_board_line("sensor", 77, 1.234567, np.array([512, 498, 2040, 1111, 87, 3000, 4000, 9]))
+
+    def swaps(line, start):
+        body, tail = line[:line.index("*")], line[line.index("*"):]
+        for i in range(start, len(body) - 1):
+            if body[i] != body[i + 1]:
+                yield body[:i] + body[i + 1] + body[i] + body[i + 2:] + tail
+
+    def accepted(line):
+        try:
+            ds.parse_board_line(line)
+            return True
+        except SerialFormatError:
+            return False
+
+    v1_missed = [s for s in swaps(line1, 1) if accepted(s)]
+    assert len(v1_missed) > 10  # the XOR passes every digit swap that keeps the syntax
+    v2_swaps = list(swaps(line2, 0))
+    assert len(v2_swaps) > 30 and not [s for s in v2_swaps if accepted(s)]
+
+
+def test_board_line_v2_rejections():
+    line = ds.format_board_line("sensor", 5, 0.5, np.arange(1, 9))
+    with pytest.raises(SerialFormatError, match="bad checksum: line says"):
+        ds.parse_board_line(line.replace(",3,", ",7,"))
+    with pytest.raises(SerialFormatError, match=r"expected 6 fields \(seq \+ t_us \+ 4 counts\)"):
+        ds.parse_board_line(line, n_seg=4)
+    body = "S2,5,500000,1,-2,3"
+    with pytest.raises(SerialFormatError, match="field 3 'c1'.*not an unsigned integer"):
+        ds.parse_board_line(f"{body}*{ds.crc16(body):04X}\n", n_seg=3)
+    body = "P2,1,0,5,6"
+    with pytest.raises(SerialFormatError, match=r"expected 3 fields"):
+        ds.parse_board_line(f"{body}*{ds.crc16(body):04X}")
+    body = "S2,99999999999,0,1"
+    with pytest.raises(SerialFormatError, match="'seq': 11 digits"):
+        ds.parse_board_line(f"{body}*{ds.crc16(body):04X}", n_seg=1)
+    with pytest.raises(SerialFormatError, match="a pressure sentence, not a sensor sample"):
+        ds.parse_sensor_line(ds.format_board_line("pressure", 0, 0.0, 1.0))
+    for bad in (line[:-6] + "*DB7\n", "Q2,1,2*0000", line.replace("S2", "S3"), "S2*FFFF"):
+        with pytest.raises(SerialFormatError, match="malformed"):
+            ds.parse_board_line(bad)
+    with pytest.raises(SerialFormatError, match="'seq'"):
+        ds.format_board_line("sensor", -1, 0.0, np.arange(8))
+    with pytest.raises(SerialFormatError, match="'kind'"):
+        ds.format_board_line("force", 0, 0.0, np.arange(8))
+    with pytest.raises(SerialFormatError, match="finite pressure"):
+        ds.format_board_line("pressure", 0, 0.0, float("nan"))
+
+
 def test_serial_line_rejections():
     line = ds.format_sensor_line(0.5, np.arange(1, 9))
     corrupted = line.replace(",3,", ",7,")
     with pytest.raises(SerialFormatError, match="bad checksum"):
         ds.parse_sensor_line(corrupted)
-    with pytest.raises(SerialFormatError, match=r"expected 1 \+ 4 fields"):
+    with pytest.raises(SerialFormatError, match=r"expected 5 fields \(t_us \+ 4 counts\)"):
         ds.parse_sensor_line(line, n_seg=4)
     for bad in ("", "S*00", "X,1,2*03", line.replace("*", ""), line.replace(",3,", ",-3,"), " " + line,
                 line.replace(",3,", ",3.0,"), line[:-4] + "*G0\n"):
