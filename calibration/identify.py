@@ -573,6 +573,42 @@ def read_checkpoint(path) -> tuple[dict, dict]:
     return meta, contents
 
 
+def save_calibration(path, device: dv.Device, regressor, mp: ch.ModelParams) -> Path:
+    """Write a calibration (the regressor's parameters and E, scale) for deployment, atomically,
+    in the checkpoint format (plain arrays and a sha256, nothing pickled). Returns the path."""
+    leaves = jax.tree_util.tree_leaves(regressor)
+    n_seg = int(regressor.norm.x_mean.shape[0])
+    n_out = int(regressor.norm.y_mean.shape[0])
+    meta = {"kind": "calibration", "device": device.id, "regressor": device.readout["regressor"],
+            "n_seg": n_seg, "n_out": n_out, "E_pa": float(np.exp(mp.log_E)), "scale": float(np.exp(mp.log_scale))}
+    arrays = {f"regressor/{i:03d}": np.asarray(x) for i, x in enumerate(leaves)}
+    arrays |= {"model/log_E": np.asarray(mp.log_E), "model/log_scale": np.asarray(mp.log_scale)}
+    write_checkpoint(path, meta, arrays)
+    return Path(path)
+
+
+def load_calibration(path, device: dv.Device):
+    """(regressor params, ModelParams, meta) of a calibration `save_calibration` wrote, for
+    `device`; CheckpointError naming the file when it is unreadable, corrupt, not a calibration,
+    of another device or regressor kind, or its arrays do not fit that regressor."""
+    meta, arrays = read_checkpoint(path)
+    refuse = lambda why: CheckpointError(f"{path}: {why}")
+    if meta.get("kind") != "calibration":
+        raise refuse("not a calibration (a joint-fit checkpoint? the main job writes calibration_<device>.npz)")
+    if meta["device"] != device.id or meta["regressor"] != device.readout["regressor"]:
+        raise refuse(f"a calibration of device {meta['device']!r} ({meta['regressor']}), not of {device.id!r} "
+                     f"({device.readout['regressor']})")
+    template = init_regressor(device, jax.random.PRNGKey(0), meta["n_seg"], meta["n_out"])
+    leaves, treedef = jax.tree_util.tree_flatten(template)
+    got = [arrays.get(f"regressor/{i:03d}") for i in range(len(leaves))]
+    if len(arrays) != len(leaves) + 2 or any(g is None or g.shape != np.shape(t) for g, t in zip(got, leaves)):
+        raise refuse(f"its arrays do not fit a {meta['regressor']} regressor of {meta['n_seg']} inputs and "
+                     f"{meta['n_out']} outputs")
+    reg = jax.tree_util.tree_unflatten(treedef, [jnp.asarray(g) for g in got])
+    mp = ch.ModelParams(jnp.asarray(arrays["model/log_E"]), jnp.asarray(arrays["model/log_scale"]))
+    return reg, mp, meta
+
+
 def data_digest(data: RigData) -> str:
     """sha256 of everything a fit reads of the data: the rig and, per session, its frames,
     shape vectors, regressor inputs and valid frames -- bit for bit (loading a recording runs

@@ -30,7 +30,10 @@ outline's area centroid against the projected centre), it is at most 0.004 px (s
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import NamedTuple
 
 import cv2
 import numpy as np
@@ -250,3 +253,78 @@ def track_frames(frames, calib: CameraCalibration, n_markers: int) -> np.ndarray
             raise ValueError(f"frame {k}: {e}") from e
         out.append(xz[np.argsort(xz[:, 0])])
     return np.array(out).reshape(-1, n_markers, 2)
+
+
+# ------------------------------------------------------------------------------ a live camera
+
+
+class CameraFrame(NamedTuple):
+    """One captured frame: index (from 0), t_host_s (host monotonic clock at capture [s]),
+    t_source_s (the source's own position [s]: a file's frame time, a driver's timestamp; NaN if
+    it gives none), image (H, W) uint8 grayscale."""
+
+    index: int
+    t_host_s: float
+    t_source_s: float
+    image: np.ndarray
+
+
+def open_camera(source) -> cv2.VideoCapture:
+    """An OpenCV VideoCapture of `source`: a device index (int, or a string of digits), a video
+    file, or an image sequence given as a printf pattern ("clip/frame_%02d.png", read by OpenCV's
+    image-sequence backend: lossless, as the marker centroids need). ValueError naming the source
+    and why when it does not open or yields no frame."""
+    spec = int(source) if isinstance(source, int) or str(source).isdigit() else str(source)
+    if isinstance(spec, str) and "%" not in spec and not Path(spec).exists():
+        raise ValueError(f"camera source {spec!r}: no such file (a device is an index, an image sequence a "
+                         f"pattern such as frame_%02d.png)")
+    cap = cv2.VideoCapture(spec)
+    if not cap.isOpened():
+        raise ValueError(f"camera source {spec!r}: OpenCV cannot open it (no such device, or an unsupported codec)")
+    return cap
+
+
+def camera_frames(source, rate_hz: float | None = None, loop: bool = False, stop=None):
+    """Frames of `source` (see `open_camera`) as CameraFrame, grayscale. rate_hz: pace a file to
+    this frame rate on the host clock (a device paces itself: None); loop: restart a file at its
+    end (a bench's endless camera); stop: an Event that ends the stream. Each frame's t_host_s is
+    taken when its grab returns (the capture time as the host sees it)."""
+    cap = open_camera(source)
+    period = 1.0 / rate_hz if rate_hz else 0.0
+    t_next, index = time.monotonic(), 0
+    try:
+        while stop is None or not stop.is_set():
+            if period:
+                wait = t_next - time.monotonic()
+                if wait > 0:
+                    time.sleep(wait)
+                t_next = max(t_next, time.monotonic()) + period  # late: no burst to catch up, as a camera
+            if not cap.grab():
+                if loop and index > 0:
+                    cap.release()
+                    cap = open_camera(source)
+                    continue
+                return
+            t_host = time.monotonic()
+            t_src = cap.get(cv2.CAP_PROP_POS_MSEC) / 1e3
+            ok, im = cap.retrieve()
+            if not ok:
+                return
+            if im.ndim == 3:
+                im = cv2.cvtColor(im, cv2.COLOR_BGR2GRAY)
+            yield CameraFrame(index, t_host, t_src if np.isfinite(t_src) else float("nan"), im)
+            index += 1
+    finally:
+        cap.release()
+
+
+def track_frame(image: np.ndarray, calib: CameraCalibration, n_markers: int):
+    """One frame's markers: (markers_px (n_markers, 2) [px], base_px (2,) [px], markers_xz
+    (n_markers, 2) [m]), the base marker being the blob nearest the clamp (smallest model x) and
+    the body's markers ordered along x, as the dataset's camera stream stores them. ValueError if
+    the frame does not hold n_markers + 1 markers."""
+    px = detect_markers(image, n_markers + 1)
+    xz = pixels_to_plane(calib, px)
+    order = np.argsort(xz[:, 0])
+    px, xz = px[order], xz[order]
+    return px[1:], px[0], xz[1:]

@@ -15,7 +15,6 @@ DIR/diagnosis_*.png.
 from __future__ import annotations
 
 import argparse
-import io
 import json
 import pickle
 import time
@@ -25,41 +24,16 @@ import jax
 import numpy as np
 
 
-def _tree_to_npz(tree) -> bytes:
-    leaves, _ = jax.tree_util.tree_flatten(tree)
-    buf = io.BytesIO()
-    np.savez(buf, **{f"leaf{i}": np.asarray(x) for i, x in enumerate(leaves)})
-    return buf.getvalue()
-
-
-def _tree_from_npz(path: Path, template):
-    _, treedef = jax.tree_util.tree_flatten(template)
-    with np.load(path) as z:
-        leaves = [z[f"leaf{i}"] for i in range(len(z.files))]
-    if len(leaves) != treedef.num_leaves:
-        raise ValueError(f"{path}: {len(leaves)} arrays, the calibration has {treedef.num_leaves}")
-    out = jax.tree_util.tree_unflatten(treedef, [jax.numpy.asarray(x) for x in leaves])
-    for a, b in zip(jax.tree_util.tree_leaves(out), jax.tree_util.tree_leaves(template)):
-        if a.shape != b.shape:
-            raise ValueError(f"{path}: an array of shape {a.shape} where the calibration has {b.shape}")
-    return out
-
-
 def calibrate(est, data, key, out: Path, calibration: Path | None):
     """(regressor params, ModelParams, info): from `calibration` (a saved calibration.npz) or the
     staged calibration of the dataset, saved to out/calibration.npz."""
-    from calibration import chain as ch
     from calibration import identify as idf
-    from fem_jax.files import atomic_write
 
-    x, y = idf.training_set(data)
-    template = {"regressor": idf.init_regressor(data.device, key, x.shape[-1], y.shape[1]),
-                "model": ch.model_params(1.0, 1.0)}
     if calibration is not None:
-        theta = _tree_from_npz(calibration, template)
-        return theta["regressor"], theta["model"], {"calibration": str(calibration)}
+        reg, mp, _ = idf.load_calibration(calibration, data.device)
+        return reg, mp, {"calibration": str(calibration)}
     reg, mp, info = idf.staged_calibration(est, data, key)
-    atomic_write(out / "calibration.npz", _tree_to_npz({"regressor": reg, "model": mp}))
+    idf.save_calibration(out / "calibration.npz", data.device, reg, mp)
     return reg, mp, info
 
 

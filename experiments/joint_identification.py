@@ -132,6 +132,7 @@ def run_rig(rig, data_dir, out_dir, stride, steps, key, reduced=False, reduced_c
     theta, hist = idf.joint_fit({"model": mp, "regressor": reg}, est, data, opts, key,
                                 checkpoint=checkpoint_path(out_dir, rig), red=red if opts.chain == "reduced" else None)
     mpj = theta["model"]
+    idf.save_calibration(out_dir / f"calibration_{rig}.npz", data.device, theta["regressor"], mpj)  # for deployment
     joint = {"E": float(np.exp(mpj.log_E)), "scale": float(np.exp(mpj.log_scale)), "history": hist,
              "score": score(est, mpj, theta["regressor"], data, stride, with_camera=True)}
     if reduced:

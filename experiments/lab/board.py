@@ -16,12 +16,16 @@ Faults (`Fault`, at a playback time on the recording's clock, in order):
   (the board's UART buffer overflows), their sequence numbers skipped;
 - "unplug": the terminal closed and its link removed for `duration_s`, then a new one created and
   linked (lines due meanwhile are never sent);
-- "clock_jump": the board's clock jumps by `size` seconds from then on.
+- "clock_jump": the board's clock jumps by `size` seconds from then on;
+- "saturated": the next sensor line reads full scale (2^`size` - 1 counts, `size` the ADC's bits) on
+  its first segment, as an open sensor wire does: a well-formed line with a reading no estimate
+  can come from.
 
 A reader that does not keep up fills the terminal's buffer: lines that do not fit are dropped and
 counted (`overflow`), as a board's full transmit buffer would. `log` holds (stream, seq, host
 time [s, time.monotonic] when its write began) of every complete line sent, `events` (kind, host start,
-host end) of every fault: the tests check the reader against them.
+host end) of every fault: the tests check the reader against them (`keep_log=False`: only the
+counts `sent` of complete lines per stream, for a long soak).
 """
 from __future__ import annotations
 
@@ -37,7 +41,7 @@ import numpy as np
 
 from calibration.dataset import Recording, format_board_line
 
-FAULT_KINDS = ("garbage", "bad_checksum", "truncated", "stall", "unplug", "clock_jump")
+FAULT_KINDS = ("garbage", "bad_checksum", "truncated", "stall", "unplug", "clock_jump", "saturated")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -82,11 +86,13 @@ class BoardEmulator:
     (10: 300 sensor lines/s); faults: Faults by playback time; loop: replay forever; seed: garbage."""
 
     def __init__(self, recording: Recording, link: str | Path, speed: float = 1.0, faults=(), loop: bool = False,
-                 seed: int = 0):
+                 seed: int = 0, keep_log: bool = True):
         self.rows = _schedule(recording)
         self.duration = self.rows[-1][0] - self.rows[0][0] + 1.0 / recording["sensor"].rate_hz
         self.link, self.speed, self.loop = Path(link), float(speed), loop
         self.faults = sorted(faults, key=lambda f: f.at_s)
+        self.keep_log = keep_log  # False: count the lines sent, keep no log (a long soak's memory stays flat)
+        self.sent = {"sensor": 0, "pressure": 0}
         self.rng = np.random.default_rng(seed)
         self.log: list[tuple[str, int, float]] = []
         self.events: list[tuple[str, float, float]] = []
@@ -194,15 +200,21 @@ class BoardEmulator:
                         i = line.index(b",", 3) + 1  # the first digit of t_us
                         line = line[:i] + bytes([ord("0") + (line[i] - ord("0") + 1) % 10]) + line[i + 1:]
                         complete = False
+                    elif pending.kind == "saturated" and stream == "sensor":
+                        values = values.copy()
+                        values[0] = 2 ** int(pending.size) - 1
+                        line = format_board_line(stream, k, t_board + rep * self.duration + jump, values).encode()
                     elif pending.kind == "truncated":
                         line = line[:len(line) // 2]
                         complete = False
-                    if pending.kind != "bad_checksum" or stream == "sensor":
+                    if pending.kind not in ("bad_checksum", "saturated") or stream == "sensor":
                         self.events.append((pending.kind, time.monotonic(), time.monotonic()))
                         pending = None
                 t_sent = time.monotonic()  # before the write: a reader that opened before this sees the line
                 if self._write(line) and complete:
-                    self.log.append((stream, k, t_sent))
+                    self.sent[stream] += 1
+                    if self.keep_log:
+                        self.log.append((stream, k, t_sent))
             rep += 1
             if not self.loop:
                 break
@@ -223,15 +235,15 @@ def main(argv=None) -> None:
     ap.add_argument("--faults-every", type=float, default=0.0, help="inject a fault every this many seconds (0: none)")
     a = ap.parse_args(argv)
     rec = load_recording(a.recording)
-    faults = periodic_faults(1e9 if a.loop else 1e3, a.faults_every) if a.faults_every > 0 else ()
-    emu = BoardEmulator(rec, a.link, a.speed, faults, loop=a.loop).start()
+    faults = periodic_faults(24 * 3600.0, a.faults_every) if a.faults_every > 0 else ()  # a day of faults
+    emu = BoardEmulator(rec, a.link, a.speed, faults, loop=a.loop, keep_log=False).start()
     print(f"board on {a.link} -> {os.readlink(a.link)} ({len(emu.rows)} lines, x{a.speed:g})", flush=True)
     try:
         emu.done.wait()
     except KeyboardInterrupt:
         pass
     emu.stop()
-    print(f"sent {len(emu.log)} lines, {emu.overflow} dropped on a full buffer, {len(emu.events)} faults")
+    print(f"sent {emu.sent} lines, {emu.overflow} dropped on a full buffer, {len(emu.events)} faults")
 
 
 if __name__ == "__main__":
