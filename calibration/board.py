@@ -212,7 +212,8 @@ class BoardReader:
             time.sleep(min(timeout, self.retry_s))
             return []
         try:
-            self._serial.timeout = timeout
+            if self._serial.timeout != timeout:  # a change reconfigures the port (tcsetattr): only when needed
+                self._serial.timeout = timeout
             chunk = self._serial.read(max(1, self._serial.in_waiting))
         except (serial.SerialException, OSError, TypeError):  # the device is gone (pyserial may raise TypeError on a closed fd)
             self._drop()

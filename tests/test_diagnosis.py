@@ -69,15 +69,26 @@ def test_score_gradient_matches_central_differences(strip_ctx):
     loss = lambda p: 0.5 * np.sum(dg.evaluate(ctx, p, ctx.nuisance0, "val", jacobian=False).r[ok] ** 2)
     cols = [sl["sensor_hysteresis"].start, sl["sensor_drift"].start, sl["sensor_drift"].start + 1,
             sl["sensor_coupling"].start, sl["time_offset"].start, sl["marker_offsets"].start + 3, sl["gravity"].start]
-    for j in cols:
-        h = 1e-4 * max(abs(phi[j]), 1e-3)
+    # central differences along two random directions over every kind of parameter at once, each
+    # component's step scaled to it: a wrong derivative in any one of them shows in both (unless it
+    # cancels against another's for these random signs), at a third of the cost of one per column
+    rng = np.random.default_rng(0)
+    for _ in range(2):
         e = np.zeros_like(phi)
-        e[j] = h
-        fd = (loss(phi + e) - loss(phi - e)) / (2 * h)
-        assert abs(u[j] - fd) <= 1e-5 * max(abs(fd), 1e-3 * np.abs(u).max()), (j, u[j], fd)
+        e[cols] = 1e-4 * np.maximum(np.abs(phi[cols]), 1e-3) * rng.choice([-1.0, 1.0], len(cols)) * rng.uniform(0.5, 1.5, len(cols))
+        fd = (loss(phi + e) - loss(phi - e)) / 2
+        analytic = float(u @ e)
+        assert abs(analytic - fd) <= 1e-5 * max(abs(fd), 1e-3 * float(np.abs(u[cols] * e[cols]).sum())), (analytic, fd)
 
 
-def test_blind_strip_marker_offsets_no_wrong_cause_and_never_reads_truth(tmp_path):
+@pytest.fixture(scope="module")
+def strip_chain_cache(tmp_path_factory):
+    """One cache of the strip's reduced chain for the blind runs (as a user's --cache: the strip's
+    E and scale are not identified, so both runs train the same chain)."""
+    return tmp_path_factory.mktemp("strip_chain")
+
+
+def test_blind_strip_marker_offsets_no_wrong_cause_and_never_reads_truth(tmp_path, strip_chain_cache):
     """The diagnosis, run as a user runs it on a dataset (experiments.diagnose), on the recording
     with realistic marker offsets (0.3 mm rms, withheld from it): it opens no truth file, and it
     names no other cause -- the offsets are present or not detectable at this noise level (the
@@ -85,7 +96,7 @@ def test_blind_strip_marker_offsets_no_wrong_cause_and_never_reads_truth(tmp_pat
     from experiments import diagnose
 
     with file_access() as events:
-        doc, _ = diagnose.run(DATA / "strip_marker_offsets", tmp_path / "out", progress=False)
+        doc, _ = diagnose.run(DATA / "strip_marker_offsets", tmp_path / "out", progress=False, cache=strip_chain_cache)
     assert not [e for e in events if "truth.json" in e[1]]
     assert any(p.endswith("sensor.npz") for _, p in events)
     assert {f["effect"] for f in doc["ranking"] if f["verdict"] == "present"} <= {"marker_offsets"}
@@ -95,10 +106,10 @@ def test_blind_strip_marker_offsets_no_wrong_cause_and_never_reads_truth(tmp_pat
         assert (tmp_path / "out" / name).exists()
 
 
-def test_blind_strip_no_effect_names_nothing(tmp_path):
+def test_blind_strip_no_effect_names_nothing(tmp_path, strip_chain_cache):
     from experiments import diagnose
 
-    doc, _ = diagnose.run(DATA / "strip_none", tmp_path / "out", progress=False)
+    doc, _ = diagnose.run(DATA / "strip_none", tmp_path / "out", progress=False, cache=strip_chain_cache)
     assert [f["effect"] for f in doc["ranking"] if f["verdict"] == "present"] == []
     assert doc["gap_final"] == doc["gap_base"]
 

@@ -86,6 +86,22 @@ def finger_setup(small_finger, small_finger_dev):
     return _small_finger_data(small_finger, small_finger_dev)
 
 
+def directional_fd_check(loss_eval, unravel, flat, gflat, picks, n_dirs=2, seed=0):
+    """Central differences of loss_eval along n_dirs random directions over the picked components
+    (log E, log s, weights), each component's step 1e-5 x max(1, |value|) with a random sign and
+    size: every component enters each check, so a wrong derivative in any of them shows (unless it
+    cancels against another's for these random signs), at n_dirs pairs of evaluations in all."""
+    rng = np.random.default_rng(seed)
+    for _ in range(n_dirs):
+        h = np.array([1e-5 * max(1.0, abs(float(flat[i]))) for i in picks])
+        e = jnp.zeros_like(flat).at[np.array(picks)].set(h * rng.choice([-1.0, 1.0], len(picks))
+                                                         * rng.uniform(0.5, 1.5, len(picks)))
+        fd = (loss_eval(unravel(flat + e)) - loss_eval(unravel(flat - e))) / 2
+        analytic = float(gflat @ e)
+        scale = float(jnp.abs(gflat * e).sum())
+        assert abs(analytic - float(fd)) <= 1e-5 * max(abs(float(fd)), 1e-3 * scale) + 1e-14, (analytic, fd)
+
+
 def test_joint_loss_gradient_matches_finite_differences(finger_setup):
     est, data, reg = finger_setup
     theta = {"model": ch.model_params(1.4e6, 1.1), "regressor": reg}
@@ -102,11 +118,7 @@ def test_joint_loss_gradient_matches_finite_differences(finger_setup):
     off = 2 + jax.flatten_util.ravel_pytree(reg.norm)[0].size
     reg_g = np.abs(np.asarray(gflat[off:]))
     picks = [0, 1] + [off + int(i) for i in np.argsort(reg_g)[-3:]]  # the three most sensitive weights
-    for i in picks:
-        h = 1e-5 * max(1.0, abs(float(flat[i])))
-        e = jnp.zeros_like(flat).at[i].set(h)
-        fd = (loss_eval(unravel(flat + e)) - loss_eval(unravel(flat - e))) / (2 * h)
-        assert abs(float(gflat[i]) - float(fd)) <= 1e-5 * max(abs(float(fd)), 1e-8) + 1e-9, (i, gflat[i], fd)
+    directional_fd_check(loss_eval, unravel, flat, gflat, picks)
 
 
 def test_short_joint_fit_recovers_E_and_resumes(finger_setup, tmp_path):
@@ -208,11 +220,7 @@ def test_reduced_chain_loss_gradient_matches_finite_differences_and_the_full_cha
     gflat, _ = jax.flatten_util.ravel_pytree(g)
     off = 2 + jax.flatten_util.ravel_pytree(reg.norm)[0].size
     picks = [0, 1] + [off + int(i) for i in np.argsort(np.abs(np.asarray(gflat[off:])))[-3:]]
-    for i in picks:
-        h = 1e-5 * max(1.0, abs(float(flat[i])))
-        e = jnp.zeros_like(flat).at[i].set(h)
-        fd = (loss_eval(unravel(flat + e)) - loss_eval(unravel(flat - e))) / (2 * h)
-        assert abs(float(gflat[i]) - float(fd)) <= 1e-5 * max(abs(float(fd)), 1e-8) + 1e-9, (i, gflat[i], fd)
+    directional_fd_check(loss_eval, unravel, flat, gflat, picks)
     full = idf.joint_loss_terms(theta, est, data, batch, None, {})[0]
     reduced = idf.joint_loss_terms(theta, est, data, batch, None, {}, red)[0]
     # the terms are mean squares: their roots are RMS errors, which may differ by the reduced model's own

@@ -173,7 +173,7 @@ def test_a_stall_splits_a_recording_instead_of_interpolating_across_it(tmp_path)
         summary = lv.run_bench(BoardReader(str(link), stall_s=0.5), journal=journal, progress=False, duration_s=6.5,
                                camera=(f"{CLIP}/frame_%02d.png", tr.CameraCalibration.from_dict(calib), 11, 30.0))
     paths, report = journal.finish(out)
-    assert summary["board"]["stalls"] == 1 and summary["board"]["lost"] >= 25
+    assert summary["board"]["stalls"] == 1 and summary["board"]["lost"] >= 20  # lines due up to 0.25 s before its end are sent late
     assert [p.name for p in paths] == ["train", "train.2"] and report["pieces_dropped"] == 0
     d = ds.load_dataset(out)
     assert all(d[s].meta["duration_s"] > 2.0 for s in ("train", "train.2"))
