@@ -26,10 +26,9 @@ pressure_pa [Pa]; camera t_host [s], markers_px (n_markers, 2), base_px (2,) [px
 """
 from __future__ import annotations
 
+import io
 import json
-import os
 import shutil
-import tempfile
 import threading
 import time
 from pathlib import Path
@@ -37,6 +36,7 @@ from pathlib import Path
 import numpy as np
 
 from calibration import dataset as ds
+from fem_jax.files import atomic_write, write_json
 
 __all__ = ["JOURNAL_FORMAT", "MIN_PIECE_S", "Journal", "JournalError", "journal_pieces", "recover"]
 
@@ -49,29 +49,6 @@ _HEADER_KEYS = ("format", "device", "session", "protocol", "board", "camera", "r
 
 class JournalError(ValueError):
     """A journal that cannot be made into a dataset; the message names the file and the problem."""
-
-
-def _fsync_dir(d: Path) -> None:
-    fd = os.open(d, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
-def _write_file(path: Path, write) -> None:
-    """write(fh) into a temporary file beside path, fsynced, renamed into place, directory fsynced."""
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            write(fh)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    _fsync_dir(path.parent)
 
 
 class Journal:
@@ -96,7 +73,7 @@ class Journal:
         self.header = {"format": JOURNAL_FORMAT, "device": device, "session": session, "protocol": protocol,
                        "board": dict(board), "camera": camera, "rates": {k: float(v) for k, v in rates.items()},
                        "description": description, "t_host_start": time.monotonic()}
-        _write_file(self.path / "header.json", lambda fh: fh.write(json.dumps(self.header, indent=1).encode()))
+        write_json(self.path / "header.json", self.header)
         self.flush_s = flush_s
         self._lock = threading.Lock()
         self._rows: dict[str, list] = {s: [] for s in rates}
@@ -122,7 +99,9 @@ class Journal:
             k = self._chunks
         arrays = {f"{s}/{f}": np.array([r[i] for r in rs]) for s, rs in rows.items() if rs
                   for i, f in enumerate(_FIELDS[s])}
-        _write_file(self.path / f"chunk_{k:06d}.npz", lambda fh: np.savez(fh, **arrays))
+        buf = io.BytesIO()
+        np.savez(buf, **arrays)
+        atomic_write(self.path / f"chunk_{k:06d}.npz", buf.getvalue())
 
     def _flusher(self) -> None:
         while not self._stop.wait(self.flush_s):

@@ -10,7 +10,8 @@ from pathlib import Path
 
 def atomic_write(path, data: bytes | str) -> Path:
     """Write data (bytes, or str as UTF-8) to path through a temporary file beside it, fsynced,
-    then renamed over it; the parent folder is created. Returns the path."""
+    then renamed over it, and the folder fsynced (the rename itself survives a power cut); the
+    parent folder is created. Returns the path."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
@@ -23,6 +24,11 @@ def atomic_write(path, data: bytes | str) -> Path:
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+    dfd = os.open(path.parent, os.O_RDONLY)
+    try:
+        os.fsync(dfd)
+    finally:
+        os.close(dfd)
     return path
 
 

@@ -178,3 +178,31 @@ def test_a_stall_splits_a_recording_instead_of_interpolating_across_it(tmp_path)
     d = ds.load_dataset(out)
     assert all(d[s].meta["duration_s"] > 2.0 for s in ("train", "train.2"))
     assert not (tmp_path / "j").exists()  # finish removed the journal: everything is in the dataset
+
+
+def test_a_journal_that_cannot_make_a_dataset_says_why(tmp_path):
+    rec = ds.load_recording(f"{STRIP}/test")
+    with pytest.raises(jn.JournalError, match="header.json: missing"):
+        jn.recover(tmp_path, tmp_path / "out")
+    j = jn.Journal(tmp_path / "j", "strip", "live", "hand", rec.board, None, {"sensor": 30.0})
+    for t, c in zip(rec["sensor"].t[:200], rec["sensor"]["counts"]):
+        j.append("sensor", t, t, c)
+    j.close()
+    with pytest.raises(jn.JournalError, match="a 'hand' dataset needs camera, sensor and a camera calibration"):
+        jn.recover(tmp_path / "j", tmp_path / "out")
+    with pytest.raises(jn.JournalError, match="'arm' session needs a force-torque stream"):
+        jn.Journal(tmp_path / "k", "strip", "test", "arm", rec.board, None, {"sensor": 30.0})
+    with pytest.raises(FileExistsError):
+        jn.Journal(tmp_path / "j", "strip", "live", "hand", rec.board, None, {"sensor": 30.0})
+
+
+def test_the_command_line_dispatches_to_each_job(capsys):
+    from experiments import cli
+
+    for command in ("live", "record", "emulate", "identify", "diagnose"):
+        with pytest.raises(SystemExit) as e:
+            cli.main([command, "--help"])
+        assert e.value.code == 0 and f"fem-jax {command}" in capsys.readouterr().out
+    with pytest.raises(SystemExit):
+        cli.main(["bench", "live", "--help"])
+    assert cli.main(["nothing"]) == 2 and "unknown command" in capsys.readouterr().err
