@@ -303,20 +303,24 @@ def _check_counts(counts: np.ndarray, cmax: int, file: Path | str, field: str) -
             raise _error(file, field, f"{what} at {where}: got {value}{hint}")
 
 
-def resistance_ohm(counts: Any, board: Mapping[str, Any]) -> np.ndarray:
+def resistance_ohm(counts: Any, board: Mapping[str, Any], invalid: str = "raise") -> np.ndarray:
     """Segment resistances [Ω] from ADC counts: the inverse of the board's voltage divider.
 
     counts: integer array, any shape (typically (n, n_seg)). board: {"vcc_v", "r_ref_ohm",
     "adc_bits", "rate_hz", "divider": "sensor_low"}. With the segment R on the low side,
     V = Vcc·R/(R + R_ref) and c = round(V/Vcc·cmax), cmax = 2^adc_bits − 1, so R = R_ref·c/(cmax − c)
-    (ratiometric: Vcc cancels). Saturated (0 or cmax) or out-of-range counts raise DatasetError.
+    (ratiometric: Vcc cancels). Saturated (0 or cmax) or out-of-range counts raise DatasetError, or
+    with invalid="nan" (a live stream, where one bad sample must not stop the loop) read NaN.
     """
     cmax = _check_board(dict(board), Path("<board>"))
     counts = np.asarray(counts)
     if counts.dtype.kind not in "iu":
         raise _error("<counts>", None, f"expected integer ADC counts, got dtype {counts.dtype}")
-    _check_counts(counts, cmax, "<counts>", "counts")
     counts = counts.astype(np.int64)  # unsigned cmax − c would wrap
+    if invalid == "nan":
+        ok = (counts > 0) & (counts < cmax)
+        return np.where(ok, board["r_ref_ohm"] * counts / np.where(ok, cmax - counts, 1), np.nan)
+    _check_counts(counts, cmax, "<counts>", "counts")
     return board["r_ref_ohm"] * counts / (cmax - counts)
 
 

@@ -26,6 +26,7 @@ import collections
 import dataclasses
 import hashlib
 import json
+import multiprocessing
 import pickle
 import queue
 import sys
@@ -45,7 +46,7 @@ from . import chain as ch
 from . import identify as idf
 from . import regressors as rg
 from .board import BoardReader
-from .dataset import DatasetError, resistance_ohm
+from .dataset import resistance_ohm
 
 __all__ = ["FRAME_FIELDS", "FrameEstimator", "FrameStats", "LiveModel", "Schedule", "live_model", "run_bench"]
 
@@ -170,11 +171,8 @@ class FrameEstimator:
         if sample.stream == "pressure":
             self.pressure = float(sample.values[0])
             return
-        try:
-            r = resistance_ohm(sample.values[None], self.lm.board)[0]
-        except DatasetError:  # a saturated or out-of-range count: no resistance
-            r = np.full(len(sample.values), np.nan)
-        self.window.append(r)
+        # a saturated or out-of-range count reads NaN: that frame, and those whose window holds it, are bad input
+        self.window.append(resistance_ohm(sample.values, self.lm.board, invalid="nan"))
 
     def warm_up(self) -> None:
         """Compile the regressor and every reduced problem once, on a frame at rest."""
@@ -261,9 +259,10 @@ def run_bench(reader: BoardReader, estimator: FrameEstimator | None = None, jour
     """Run the bench until `duration_s` [s] has passed, `stop` is set or (KeyboardInterrupt) the user
     stops it: the board reader in a thread, every sample into `journal` (if given) and, with an
     `estimator`, frame by frame into `out` (a text stream: one JSON line per frame, flushed).
-    camera: (source, CameraCalibration, n_markers, rate_hz or None) to track and journal too.
+    camera: (source, CameraCalibration, n_markers, rate_hz or None) to track (in a process of its own)
+    and journal too.
     Returns a summary: reader statistics, camera statistics, frame statistics (`FrameStats`)."""
-    from .tracker import camera_frames, track_frame
+    from .tracker import track_stream
 
     stop = stop or threading.Event()
     samples: queue.Queue = queue.Queue()
@@ -281,17 +280,43 @@ def run_bench(reader: BoardReader, estimator: FrameEstimator | None = None, jour
                 samples.put(s)
 
     def camera_loop(source, calib, n_markers, rate_hz):
-        for f in camera_frames(source, rate_hz, loop=True, stop=stop):
-            cam_stats["frames"] += 1
-            try:
-                px, base, _ = track_frame(f.image, calib, n_markers)
-            except ValueError as e:
-                cam_stats["failed"] += 1
-                cam_stats["last_error"] = str(e)
-                continue
-            cam_stats["tracked"] += 1
-            if journal is not None:
-                journal.append("camera", f.t_host_s, px, base)
+        # tracking runs in a process of its own (spawned: no fork of a process holding JAX's threads);
+        # monotonic clocks are system-wide, so its capture times are the host's
+        ctx = multiprocessing.get_context("spawn")
+        q, cam_stop = ctx.Queue(), ctx.Event()
+        proc = ctx.Process(target=track_stream, args=(source, calib, n_markers, rate_hz, q, cam_stop),
+                           name="camera", daemon=True)
+        proc.start()
+        try:
+            while True:
+                try:
+                    msg = q.get(timeout=0.1)
+                except queue.Empty:
+                    if stop.is_set():
+                        cam_stop.set()
+                    if not proc.is_alive() and q.empty():
+                        break
+                    continue
+                if msg[0] == "frame":
+                    cam_stats["frames"] += 1
+                    cam_stats["tracked"] += 1
+                    if journal is not None:
+                        journal.append("camera", *msg[1:])
+                elif msg[0] == "failed":
+                    cam_stats["frames"] += 1
+                    cam_stats["failed"] += 1
+                    cam_stats["last_error"] = msg[2]
+                elif msg[0] == "error":
+                    cam_stats["last_error"] = msg[1]
+                else:  # "end"
+                    break
+                if stop.is_set():
+                    cam_stop.set()
+        finally:
+            cam_stop.set()
+            proc.join(timeout=5.0)
+            if proc.is_alive():
+                proc.terminate()
 
     threads.append(threading.Thread(target=board_loop, name="board", daemon=True))
     if camera is not None:
@@ -313,10 +338,12 @@ def run_bench(reader: BoardReader, estimator: FrameEstimator | None = None, jour
                     break
             sensor = [s for s in batch if s.stream == "sensor"]
             received += len(sensor)
-            if estimator is None or not sensor:
+            if estimator is None:
                 continue
-            for s in batch:
+            for s in batch:  # every sample: the newest pressure, the regressor's whole window
                 estimator.push(s)
+            if not sensor:
+                continue
             newest = sensor[-1]
             t_first = newest.t_s if t_first is None else t_first
             pad = schedule(newest.t_s - t_first) if schedule is not None else None

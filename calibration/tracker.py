@@ -328,3 +328,23 @@ def track_frame(image: np.ndarray, calib: CameraCalibration, n_markers: int):
     order = np.argsort(xz[:, 0])
     px, xz = px[order], xz[order]
     return px[1:], px[0], xz[1:]
+
+
+def track_stream(source, calib: CameraCalibration, n_markers: int, rate_hz: float | None, out, stop,
+                 loop: bool = True) -> None:
+    """Track every frame of `source` (see `camera_frames`) and put on the queue `out`, per frame,
+    ("frame", t_host_s, markers_px, base_px) or ("failed", t_host_s, message); ("error", message)
+    if the source cannot be opened; ("end",) when it ends or `stop` (an Event) is set. Meant to run
+    in a process of its own (`multiprocessing`, spawned): tracking holds the interpreter lock for
+    milliseconds a frame, which an estimator in the same process would wait for."""
+    try:
+        for f in camera_frames(source, rate_hz, loop=loop, stop=stop):
+            try:
+                px, base, _ = track_frame(f.image, calib, n_markers)
+            except ValueError as e:
+                out.put(("failed", f.t_host_s, str(e)))
+                continue
+            out.put(("frame", f.t_host_s, px, base))
+    except ValueError as e:
+        out.put(("error", str(e)))
+    out.put(("end",))

@@ -77,17 +77,20 @@ def row(device: str, speed: float, seconds: float, faults_every: float = 0.0, re
             reader = BoardReader(str(link), stall_s=0.5)
             with open(Path(tmp) / "frames.jsonl", "w") as out:
                 summary = lv.run_bench(reader, fe, journal, camera, schedule, out, duration_s=seconds)
-            time.sleep(0.2)
+            emu.finish()  # then read what is still in the terminal: every line sent is accounted for
+            t_end = time.monotonic()
+            while time.monotonic() - t_end < 0.5:
+                reader.poll(0.05)
         journal.close()
         mem1 = rss_mb()
     fr = summary["frames"]
     out = {"device": device, "speed": speed, "seconds": seconds, "latency_ms": fr["latency_ms"],
            "cold_fraction": fr["cold_fraction"], "frames": fr["frames"], "skipped": fr["skipped"], "status": fr["status"],
-           "lines_sent": emu.sent, "lines_received": summary["board"]["per_stream"],
+           "lines_sent": emu.sent, "lines_received": reader.stats.per_stream,
            "journalled": summary["journal"], "camera": summary["camera"], "board_overflow": emu.overflow,
            "reduced_modes": {str(x): int(rm.V.shape[1]) for x, (rm, _) in lm.problems.items()}}
     if faults_every:
-        st = summary["board"]
+        st = reader.stats.to_dict()
         sent = sum(emu.sent.values())
         out |= {"faults_injected": {k: sum(e[0] == k for e in emu.events) for k in sorted({e[0] for e in emu.events})},
                 "reader": {k: st[k] for k in ("lines", "malformed", "bad_checksum", "resyncs", "gaps", "lost", "stalls",

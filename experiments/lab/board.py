@@ -145,10 +145,15 @@ class BoardEmulator:
         self._thread.start()
         return self
 
-    def stop(self) -> None:
+    def finish(self) -> None:
+        """Stop playing; the terminal stays, so a reader can drain what was sent."""
         self._stop.set()
         if self._thread is not None:
             self._thread.join()
+
+    def stop(self) -> None:
+        """Stop playing and close the terminal (its link removed)."""
+        self.finish()
         self._destroy()
 
     def __enter__(self) -> "BoardEmulator":
