@@ -316,12 +316,11 @@ def resistance_ohm(counts: Any, board: Mapping[str, Any], invalid: str = "raise"
     counts = np.asarray(counts)
     if counts.dtype.kind not in "iu":
         raise _error("<counts>", None, f"expected integer ADC counts, got dtype {counts.dtype}")
+    if invalid != "nan":
+        _check_counts(counts, cmax, "<counts>", "counts")  # on the stored dtype: the message shows the value given
+    ok = (counts > 0) & (counts < cmax)  # before the cast: a wrapped uint64 would turn negative
     counts = counts.astype(np.int64)  # unsigned cmax − c would wrap
-    if invalid == "nan":
-        ok = (counts > 0) & (counts < cmax)
-        return np.where(ok, board["r_ref_ohm"] * counts / np.where(ok, cmax - counts, 1), np.nan)
-    _check_counts(counts, cmax, "<counts>", "counts")
-    return board["r_ref_ohm"] * counts / (cmax - counts)
+    return np.where(ok, board["r_ref_ohm"] * counts / np.where(ok, cmax - counts, 1), np.nan)
 
 
 # ------------------------------------------------------------------------------------ recording meta
