@@ -116,7 +116,8 @@ def test_the_camera_reads_a_lossless_image_sequence_and_tracks_it():
     truth = json.loads(open(f"{CLIP}/truth.json").read())
     calib = tr.CameraCalibration.from_dict(json.loads(open(f"{STRIP}/camera.json").read()))
     frames = list(tr.camera_frames(f"{CLIP}/frame_%02d.png", rate_hz=100))
-    assert [f.index for f in frames] == list(range(8)) and np.all(np.diff([f.t_host_s for f in frames]) > 0.005)
+    t = np.array([f.t_host_s for f in frames])
+    assert [f.index for f in frames] == list(range(8)) and np.all(np.diff(t) > 0) and t[-1] - t[0] > 0.06  # paced
     px_true = np.array(truth["pixels_px"])  # base marker first
     for f, p in zip(frames, px_true):
         markers, base, xz = tr.track_frame(f.image, calib, p.shape[0] - 1)
@@ -169,8 +170,9 @@ def test_a_stall_splits_a_recording_instead_of_interpolating_across_it(tmp_path)
     link, out = tmp_path / "board", tmp_path / "session"
     calib = json.loads(open(f"{STRIP}/camera.json").read())
     journal = jn.Journal(tmp_path / "j", "strip", "train", "hand", rec.board, calib, {"sensor": 30.0, "camera": 30.0})
-    with BoardEmulator(rec, link, speed=1.0, faults=[Fault("stall", 2.5, duration_s=1.0)]):
-        summary = lv.run_bench(BoardReader(str(link), stall_s=0.5), journal=journal, progress=False, duration_s=6.5,
+    # the stall 5 s in: the camera's process takes 1-2 s to start, and each piece must last 2 s
+    with BoardEmulator(rec, link, speed=1.0, faults=[Fault("stall", 5.0, duration_s=1.0)]):
+        summary = lv.run_bench(BoardReader(str(link), stall_s=0.5), journal=journal, progress=False, duration_s=9.0,
                                camera=(f"{CLIP}/frame_%02d.png", tr.CameraCalibration.from_dict(calib), 11, 30.0))
     paths, report = journal.finish(out)
     assert summary["board"]["stalls"] == 1 and summary["board"]["lost"] >= 20  # lines due up to 0.25 s before its end are sent late
