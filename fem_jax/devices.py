@@ -363,16 +363,17 @@ def cavity_faces(mesh: Mesh) -> np.ndarray:
 # ---------------------------------------------------------------- building
 
 
-def device_mesh(dev: Device, max_cell=None, min_cell=..., grade_at=..., element=None) -> Mesh:
+def device_mesh(dev: Device, max_cell=None, min_cell=..., grade_at=..., element=None, refine: int = 1) -> Mesh:
     """The device's mesh with its named sets. For a surface device, max_cell / min_cell /
-    grade_at / element override the file's (a finer mesh of the same body)."""
+    grade_at / element override the file's and refine splits every cell of its grid into
+    refine**3 (a finer mesh of the same body, nested in the file's)."""
     m = dev.mesh
     if "surface" in m:
         mesh, _, _ = mesh_from_stl(m["surface"], tuple(max_cell or m["max_cell"]), element or m["element"],
                                    name=dev.id, min_cell=m["min_cell"] if min_cell is ... else min_cell,
-                                   grade_at=m["grade_at"] if grade_at is ... else grade_at)
+                                   grade_at=m["grade_at"] if grade_at is ... else grade_at, refine=refine)
     else:
-        if max_cell is not None or element is not None:
+        if max_cell is not None or element is not None or refine != 1:
             raise DeviceError(f"{dev.path}: a device with a mesh file has no mesh options to override")
         mesh = read_tet_mesh(m["file"], m["units"], name=dev.id)
     where = lambda kind, name: f"{dev.path}: {kind} {name!r}"

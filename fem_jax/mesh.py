@@ -164,11 +164,13 @@ def graded_subdivision(lo: float, hi: float, max_cell: float, min_cell: float | 
 
 
 def grid_lines_from_surface(surf, max_cell: tuple[float, float, float], min_cell: float | None = None,
-                            growth: float = 2.0, grade_at: tuple | None = None) -> list[np.ndarray]:
+                            growth: float = 2.0, grade_at: tuple | None = None, refine: int = 1) -> list[np.ndarray]:
     """Grid lines per axis: the STL's distinct vertex coordinates, each interval subdivided to
     max_cell [m] (graded from min_cell [m] at its ends when given; see graded_subdivision).
     grade_at: per axis, the coordinates [m] where cells start at min_cell (None: at every
-    vertex coordinate, i.e. towards every wall).
+    vertex coordinate, i.e. towards every wall). refine: every cell of that grid is then split
+    into refine equal parts per axis -- a nested refinement (refine**3 x the cells, thin walls
+    included), the sequence a convergence study needs.
 
     STL stores float32, so coordinates are snapped to 0.1 um before use (0.12 m would
     otherwise come back as 0.11999999731 m and named points on the faces would fall outside).
@@ -181,7 +183,11 @@ def grid_lines_from_surface(surf, max_cell: tuple[float, float, float], min_cell
         pts = [feats[0]]
         for lo, hi in zip(feats[:-1], feats[1:]):
             pts.extend(graded_subdivision(lo, hi, max_cell[axis], min_cell, growth, is_graded(lo), is_graded(hi)))
-        lines.append(np.array(pts))
+        pts = np.array(pts)
+        if refine > 1:
+            step = np.diff(pts)[:, None] * (np.arange(refine) / refine)[None, :]
+            pts = np.append((pts[:-1, None] + step).ravel(), pts[-1])
+        lines.append(pts)
     return lines
 
 
@@ -251,13 +257,13 @@ def _swap_corners_12(cells: np.ndarray, element: str) -> np.ndarray:
 
 
 def mesh_from_stl(path, max_cell, element="TET10", name=None, min_cell: float | None = None,
-                  growth: float = 2.0, grade_at: tuple | None = None) -> tuple[Mesh, list, np.ndarray]:
+                  growth: float = 2.0, grade_at: tuple | None = None, refine: int = 1) -> tuple[Mesh, list, np.ndarray]:
     """Mesh an STL (see module docstring); min_cell/growth/grade_at grade the grid towards
-    features (see grid_lines_from_surface).
+    features, refine splits every cell (see grid_lines_from_surface).
     Returns the Mesh (no named sets yet), the grid lines and the solid-cell occupancy, which
     device builders use to find cavities."""
     surf = load_surface(path)
-    lines = grid_lines_from_surface(surf, max_cell, min_cell, growth, grade_at)
+    lines = grid_lines_from_surface(surf, max_cell, min_cell, growth, grade_at, refine)
     solid = solid_cells(surf, lines)
     if not solid.any():
         raise MeshError(f"{path}: no grid cell lies inside the surface (check orientation/units)")

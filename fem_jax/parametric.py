@@ -66,6 +66,76 @@ class FingerGeometry:
     pad_radius: float = 0.003
     pad_positions: tuple = (0.020, 0.0425, 0.065, 0.080)
 
+    # what write_finger_device asks of a finger design
+    @property
+    def marker_height(self) -> float:
+        return self.base_thickness / 2
+
+    @property
+    def pressure_scale(self) -> float:
+        return FINGER_PRESSURE_SCALE
+
+    @property
+    def description(self) -> str:
+        return (f"Pneumatic finger, {self.length * 1e3:g} x {self.width * 1e3:g} x {self.height * 1e3:g} mm, one chamber "
+                "over a base with a steel constraint layer, clamped at x = 0")
+
+    def occupancy(self):
+        return _finger_occupancy(self)
+
+
+@dataclass(frozen=True)
+class BellowsFingerGeometry:
+    """Bellows (PneuNet-style) pneumatic finger: n_chambers hollow chambers in a row over a solid
+    spine, joined by a feed channel inside the spine and separated by open gaps; the steel
+    constraint layer lies on the spine's bottom face (z = 0), the sensor along it. Pressure
+    pushes each chamber's end walls apart; the layer keeps the bottom at its length, so the
+    finger curls towards -z. The arm pushes the bottom face along +z, which bends the finger the
+    other way and closes the gaps: the model has no self-contact, so the design keeps them open
+    over the whole load range (meshes/README.md gives the sizing and the measured margins).
+    Every part is an axis-aligned box, which the voxel mesher represents exactly. Lengths [m].
+    """
+
+    length: float = 0.085
+    width: float = 0.020
+    height: float = 0.030
+    spine: float = 0.019          # solid height under the gaps, constraint layer at z = 0
+    root: float = 0.006           # solid block at the clamp
+    n_chambers: int = 6
+    gap: float = 0.0074           # open gap between neighbouring chambers
+    end_wall: float = 0.0015      # the walls that unfold under pressure
+    side_wall: float = 0.0015
+    roof: float = 0.0015
+    channel_width: float = 0.004  # feed channel along x at mid-width
+    channel_height: float = 0.002
+    channel_cover: float = 0.0015  # spine material over the channel under each gap
+    marker_height: float = 0.0015  # markers on the side y = 0 near the layer
+    sensor_length: float = 0.080
+    n_sensor_points: int = 8
+    layer_EA: float = 2e4         # as FingerGeometry.layer_EA
+    pad_radius: float = 0.003
+    pad_positions: tuple = (0.020, 0.0425, 0.065, 0.080)
+    # DESIGN.md's pressures (0-1.8 kPa; sweeps 0-2 kPa) times this factor [-], the smallest that
+    # moves the tip by >= 20x the marker noise at 1.8 kPa (measured: meshes/README.md)
+    pressure_scale: float = 4.0
+
+    @property
+    def description(self) -> str:
+        return (f"Bellows pneumatic finger, {self.length * 1e3:g} x {self.width * 1e3:g} x {self.height * 1e3:g} mm, "
+                f"{self.n_chambers} chambers over a spine with a steel constraint layer, clamped at x = 0")
+
+    def occupancy(self):
+        return boxes_occupancy(*_bellows_boxes(self)[:2])
+
+    @property
+    def chamber_length(self) -> float:
+        return (self.length - self.root - (self.n_chambers - 1) * self.gap) / self.n_chambers
+
+    def gaps(self) -> list[tuple[float, float]]:
+        """(x_lo, x_hi) [m] of each gap between chambers (open above z = spine)."""
+        _, _, chambers = _bellows_boxes(self)
+        return [(a[1], b[0]) for a, b in zip(chambers[:-1], chambers[1:])]
+
 
 # default meshes [m] (largest cell per axis; the strip's grid graded from STRIP_MIN_CELL at the
 # clamp): measured discretisation errors in README and meshes/README.md
@@ -73,6 +143,7 @@ STRIP_MAX_CELL = (0.006, 0.010, 0.002)
 STRIP_MIN_CELL = 0.001
 FINGER_MAX_CELL = (0.010, 0.009, 0.0105)
 FINGER_MIN_CELL = None
+BELLOWS_MAX_CELL = (0.010, 0.010, 0.010)  # every wall one quadratic element thick
 
 STRIP_MATERIAL = dict(E=30e6, nu=0.45, density=1200.0)   # TPU 95A, anchors.md range 24-247 MPa
 FINGER_MATERIAL = dict(E=1.37e6, nu=0.45, density=1100.0)  # the paper's identified E
@@ -101,12 +172,43 @@ def _finger_occupancy(g: FingerGeometry):
     return xs, ys, zs, solid
 
 
-def write_finger_stl(g: FingerGeometry = FingerGeometry(), path: Path | None = None) -> Path:
-    path = Path(path or SHIPPED_DIR / "finger.stl")
-    xs, ys, zs, solid = _finger_occupancy(g)
-    boxes_to_stl(xs, ys, zs, solid, path)
-    return path
+def boxes_occupancy(solids, voids):
+    """A union of solid boxes minus void boxes as the cells of a rectilinear grid.
 
+    solids, voids: sequences of (lo (3,), hi (3,)) corners [m]. Returns (xs, ys, zs, solid):
+    the grid lines (every box face's coordinate, rounded to 1 nm) and the bool (nx, ny, nz)
+    occupancy -- what boxes_to_stl writes."""
+    boxes = [*solids, *voids]
+    lines = [np.unique(np.round([b[k][a] for b in boxes for k in (0, 1)], 9)) for a in range(3)]
+    centres = np.stack(np.meshgrid(*[0.5 * (l[1:] + l[:-1]) for l in lines], indexing="ij"), -1)
+    inside = lambda box: np.all((centres > np.asarray(box[0])) & (centres < np.asarray(box[1])), axis=-1)
+    solid = np.zeros(centres.shape[:3], bool)
+    for box in solids:
+        solid |= inside(box)
+    for box in voids:
+        solid &= ~inside(box)
+    return (*lines, solid)
+
+
+def _bellows_boxes(g: "BellowsFingerGeometry"):
+    """Solid and void boxes of the bellows finger, and each chamber's x extent (lo, hi) [m]."""
+    L, W, H, n = g.length, g.width, g.height, g.n_chambers
+    c = g.chamber_length
+    x0 = [g.root + i * (c + g.gap) for i in range(n)]
+    solids = [((0, 0, 0), (L, W, g.spine)), ((0, 0, 0), (g.root, W, H))]
+    solids += [((x, 0, 0), (x + c, W, H)) for x in x0]
+    floor = g.spine - g.channel_cover - g.channel_height  # cavities reach down to the feed channel
+    voids = [((x + g.end_wall, g.side_wall, floor), (x + c - g.end_wall, W - g.side_wall, H - g.roof)) for x in x0]
+    voids.append(((x0[0] + g.end_wall, (W - g.channel_width) / 2, floor),
+                  (x0[-1] + c - g.end_wall, (W + g.channel_width) / 2, floor + g.channel_height)))
+    return solids, voids, [(x, x + c) for x in x0]
+
+
+def write_finger_stl(g: FingerGeometry = FingerGeometry(), path: Path | None = None) -> Path:
+    """The surface of finger design g (either geometry) as an STL; returns its path."""
+    path = Path(path or SHIPPED_DIR / "finger.stl")
+    boxes_to_stl(*g.occupancy(), path)
+    return path
 
 # ---------------------------------------------------------------- device files
 
@@ -224,21 +326,22 @@ def write_strip_device(g: StripGeometry = StripGeometry(), directory: Path | Non
 
 def write_finger_device(g: FingerGeometry = FingerGeometry(), directory: Path | None = None, name: str = "finger",
                         max_cell=FINGER_MAX_CELL, min_cell: float | None = FINGER_MIN_CELL) -> Path:
-    """Write <name>.stl and <name>.toml (the finger's device file) into directory (default
-    meshes/); returns the .toml path. Chamber: the enclosed cavity; constraint layer: the bottom
-    node line at mid-width, the sensor points on it; markers on the side y = 0 at mid-base height
-    (last at the tip); pads on the bottom face where the arm pushes along +z, one contact a frame."""
+    """Write <name>.stl and <name>.toml (the device file of finger design g: a FingerGeometry or a
+    BellowsFingerGeometry) into directory (default meshes/); returns the .toml path. Chamber:
+    every enclosed cavity; constraint layer: the bottom node line at mid-width, the sensor points
+    on it; markers on the side y = 0 at g.marker_height (last at the tip); pads on the bottom
+    face where the arm pushes along +z, one contact a frame; pressures are DESIGN.md's times
+    g.pressure_scale."""
     directory = Path(directory or SHIPPED_DIR)
     write_finger_stl(g, directory / f"{name}.stl")
     xs = g.sensor_length * np.arange(1, g.n_sensor_points + 1) / g.n_sensor_points
     sensor = np.stack([xs, np.full_like(xs, g.width / 2), np.zeros_like(xs)], 1)
     xm = np.concatenate([xs, [g.length]])
-    markers = np.stack([xm, np.zeros_like(xm), np.full_like(xm, g.base_thickness / 2)], 1)
+    markers = np.stack([xm, np.zeros_like(xm), np.full_like(xm, g.marker_height)], 1)
     pads = [(f"x{int(round(x * 1e3))}mm", (x, g.width / 2, 0.0), (0.0, 0.0, -1.0), g.pad_radius) for x in g.pad_positions]
     mid = pads[int(np.argmin(np.abs(np.asarray(g.pad_positions) - g.length / 2)))][0]
     text = _device_toml(
-        name, f"Pneumatic finger, {g.length * 1e3:g} x {g.width * 1e3:g} x {g.height * 1e3:g} mm, one chamber over a base "
-        "with a steel constraint layer, clamped at x = 0", f"{name}.stl",
+        name, g.description, f"{name}.stl",
         dict(element="TET10", max_cell=list(max_cell), **({} if min_cell is None else dict(min_cell=min_cell))),
         dict(law="neo_hookean", **FINGER_MATERIAL, identify=["E", "scale"]),
         dict(clamped=dict(plane=dict(axis="x", at=0.0)),
@@ -248,11 +351,11 @@ def write_finger_device(g: FingerGeometry = FingerGeometry(), directory: Path | 
              markers=(markers, "camera markers on the side y = 0 at mid-base height, the last at the tip"),
              tip=(markers[-1:], "the tip (deflection figures)")),
         pads, g.layer_EA,
-        dict(pressure=dict(range=[0.0, FINGER_MAX_PRESSURE]),
+        dict(pressure=dict(range=[0.0, 2.2e3 * g.pressure_scale]),
              contact=dict(pads=[p[0] for p in pads], per_frame="one", range=[0.0, FINGER_MAX_FORCE])),
         dict(set="sensor", kind="positions", noise=FINGER_READOUT_NOISE, eps=1e-8, regressor="mlp"),
-        # 1.8 kPa x FINGER_PRESSURE_SCALE plus 5 N at mid-length
-        dict(pressure=FINGER_NOMINAL_PRESSURE, forces={mid: 5.0}),
+        # 1.8 kPa x the pressure scale plus 5 N at mid-length
+        dict(pressure=1.8e3 * g.pressure_scale, forces={mid: 5.0}),
         dict(n_samples=36, pod_tol=1e-4, ecsw_tol=1e-4))
     path = directory / f"{name}.toml"
     path.write_text(text)
@@ -260,4 +363,5 @@ def write_finger_device(g: FingerGeometry = FingerGeometry(), directory: Path | 
 
 
 if __name__ == "__main__":
-    print(write_strip_device(), write_finger_device())
+    print(write_strip_device(), write_finger_device(),
+          write_finger_device(BellowsFingerGeometry(), name="finger_bellows", max_cell=BELLOWS_MAX_CELL))

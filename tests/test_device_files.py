@@ -16,7 +16,9 @@ from fem_jax.mesh import MeshError, read_tet_mesh, write_tet_mesh
 
 
 def test_shipped_device_files_are_what_the_parametric_designs_write(tmp_path):
-    for write, name in ((pm.write_strip_device, "strip"), (pm.write_finger_device, "finger")):
+    bellows = lambda directory: pm.write_finger_device(pm.BellowsFingerGeometry(), directory, "finger_bellows",
+                                                       max_cell=pm.BELLOWS_MAX_CELL)
+    for write, name in ((pm.write_strip_device, "strip"), (pm.write_finger_device, "finger"), (bellows, "finger_bellows")):
         path = write(directory=tmp_path)
         assert path.read_text() == (dv.SHIPPED_DIR / f"{name}.toml").read_text()
         assert (tmp_path / f"{name}.stl").read_bytes() == (dv.SHIPPED_DIR / f"{name}.stl").read_bytes()

@@ -121,3 +121,47 @@ def test_strip_mesh_is_graded_towards_the_clamp():
     h = np.diff(x)  # TET10 nodes: two spacings per cell
     assert h[0] < 0.6e-3 and h[-1] > 2.5e-3
     assert np.isclose(x[-1], 0.120) and np.unique(np.round(mesh.nodes[:, 2], 9)).size == 3  # one layer
+
+
+def test_refine_splits_every_cell_and_keeps_the_body(tmp_path):
+    """A nested refinement: every line of the coarse grid stays, each cell becomes refine**3
+    cells (thin walls included), and the body's volume and cavity are unchanged."""
+    from fem_jax.mesh import grid_lines_from_surface, load_surface
+
+    g = pm.BellowsFingerGeometry()
+    dev = dv.load(pm.write_finger_device(g, tmp_path, "bellows", max_cell=pm.BELLOWS_MAX_CELL))
+    surf = load_surface(dev.mesh["surface"])
+    coarse = grid_lines_from_surface(surf, pm.BELLOWS_MAX_CELL)
+    fine = grid_lines_from_surface(surf, pm.BELLOWS_MAX_CELL, refine=3)
+    for c, f in zip(coarse, fine):
+        assert len(f) - 1 == 3 * (len(c) - 1)
+        assert np.allclose(f[::3], c)
+        assert np.allclose(np.diff(f).reshape(-1, 3), np.diff(c)[:, None] / 3)
+    box = dv.load(pm.write_finger_device(pm.FingerGeometry(), tmp_path, "box", max_cell=(0.1, 0.1, 0.1)))
+    meshes = [dv.device_mesh(box, refine=k) for k in (1, 2)]
+    assert len(meshes[1].cells) == 8 * len(meshes[0].cells)
+    assert np.isclose(_volume(meshes[1]), _volume(meshes[0]), rtol=1e-12)
+    v0 = [float(fj.build_model(m, "linear", constraint_EA=2e4).chamber_v0) for m in meshes]
+    assert np.isclose(v0[0], v0[1], rtol=1e-12)
+
+
+def test_bellows_finger_body_chambers_and_channel(tmp_path):
+    """The bellows STL is the boxes it is built from: solid volume, one cavity (the chambers
+    joined by the feed channel) of the designed volume, open gaps between the chambers."""
+    g = pm.BellowsFingerGeometry()
+    mesh = dv.device_mesh(dv.load(pm.write_finger_device(g, tmp_path, "bellows", max_cell=pm.BELLOWS_MAX_CELL)))
+    xs, ys, zs, solid = g.occupancy()
+    cell_vol = np.einsum("i,j,k->ijk", np.diff(xs), np.diff(ys), np.diff(zs))
+    assert np.isclose(_volume(mesh), cell_vol[solid].sum(), rtol=1e-9)
+    chamber_h = g.height - g.roof - (g.spine - g.channel_cover - g.channel_height)
+    n, c = g.n_chambers, g.chamber_length
+    chambers = n * (c - 2 * g.end_wall) * (g.width - 2 * g.side_wall) * chamber_h
+    # the channel's length outside the chambers: through each gap and the two walls beside it
+    channel = (n - 1) * (g.gap + 2 * g.end_wall) * g.channel_width * g.channel_height
+    check_closed(mesh.face_sets["chamber"], "chamber")
+    model = fj.build_model(mesh, "linear", constraint_EA=g.layer_EA)
+    assert np.isclose(float(model.chamber_v0), chambers + channel, rtol=1e-9)
+    total = g.length * g.width * g.height
+    gaps = sum(hi - lo for lo, hi in g.gaps()) * g.width * (g.height - g.spine)
+    assert np.isclose(_volume(mesh), total - gaps - chambers - channel, rtol=1e-9)
+    assert len(g.gaps()) == n - 1 and all(np.isclose(hi - lo, g.gap) for lo, hi in g.gaps())

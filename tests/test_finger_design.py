@@ -1,0 +1,47 @@
+"""The bellows finger's design measurements (experiments/finger_design.py): the gap measure and
+the observed order of convergence."""
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import fem_jax as fj
+from experiments import finger_design as fd
+from fem_jax import devices as dv
+from fem_jax import parametric as pm
+
+
+@pytest.fixture(scope="module")
+def bellows(tmp_path_factory):
+    g = pm.BellowsFingerGeometry()
+    dev = dv.load(pm.write_finger_device(g, tmp_path_factory.mktemp("bellows"), "bellows", max_cell=pm.BELLOWS_MAX_CELL))
+    return g, dev, fj.build_model(dv.device_mesh(dev), "linear", constraint_EA=g.layer_EA)
+
+
+def test_gaps_are_the_design_gap_at_rest_and_follow_a_rigid_motion(bellows):
+    g, dev, model = bellows
+    X = jnp.asarray(model.static.mesh.nodes)
+    assert np.allclose(fd.bellows_gaps(model, jnp.zeros_like(X), g), g.gap, rtol=1e-9)
+    a = 0.7  # a rigid rotation about y and a translation leave every gap as it was
+    R = jnp.array([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]])
+    U = X @ R.T + jnp.array([0.01, -0.02, 0.03]) - X
+    assert np.allclose(fd.bellows_gaps(model, U, g), g.gap, rtol=1e-9)
+
+
+def test_gaps_close_when_the_walls_above_the_spine_are_pushed_together(bellows):
+    g, dev, model = bellows
+    X = np.asarray(model.static.mesh.nodes)
+    lo, hi = g.gaps()[0]
+    U = np.zeros_like(X)
+    top = X[:, 2] > g.spine
+    U[top & (np.abs(X[:, 0] - lo) < 1e-7), 0] = 0.6 * g.gap  # the first gap's near wall moves across it
+    gaps = fd.bellows_gaps(model, jnp.asarray(U), g)
+    assert np.isclose(gaps[0], 0.4 * g.gap, rtol=1e-6) and np.allclose(gaps[1:], g.gap)
+    U[top & (np.abs(X[:, 0] - lo) < 1e-7), 0] = 1.5 * g.gap
+    assert fd.bellows_gaps(model, jnp.asarray(U), g)[0] < 0  # interpenetration shows as a negative gap
+
+
+def test_observed_order_recovers_a_known_order():
+    h = np.array([1.0, 0.6, 0.25])
+    for p in (0.9, 2.0, 3.1):
+        assert np.isclose(fd.observed_order(h, 2.0 + 0.3 * h ** p), p, atol=1e-6)
+    assert fd.observed_order(h, [1.0, 1.2, 1.0]) is None  # oscillating: no asymptotic range
