@@ -4,7 +4,7 @@ Equilibrium is the stationary point of the total potential energy of the free no
 displacements u (n_free,) [m]:
 
     Pi(u) = s [ sum_e int psi(F) dV  -  p (V_chamber(u) - V0) ]   (body and chamber pressure)
-          + sum_b EA / (2 l0) (l_b - l0)^2                      (constraint-layer segments)
+          + sum_b EA_b / (2 l0) (l_b - l0)^2                    (constraint-layer segments)
           - sum_k f_k d_k . (w_k u)  -  rho g . (m u)            (pad forces, gravity)
 
 so the residual r = dPi/du and the tangent K = d^2Pi/du^2 come from automatic differentiation
@@ -17,9 +17,10 @@ shape does.
 Pieces and their SOFA counterparts: TetrahedronFEMForceField (body), SurfacePressureActuator
 (chamber, H row = dV/dq), ForcePointActuator (pads; a dead load along a fixed world direction,
 spread over a small pad because a true point load on a continuum is singular), FixedConstraint
-(clamped nodes eliminated from u), the finger's constraint layer as a chain of stiff axial
+(clamped nodes eliminated from u), the finger's constraint layer as chains of stiff axial
 segments (a penalty form of SOFA's fixed-length cable; its length error is reported, not
-assumed), PositionEffector and orientation readouts over BarycentricMapping (embedded points).
+assumed; a strip of such chains across the layer's width, since a single line of nodes
+constrains less and less as the mesh is refined), PositionEffector and orientation readouts over BarycentricMapping (embedded points).
 """
 from __future__ import annotations
 
@@ -132,7 +133,7 @@ class Model:
     chamber_v0: jax.Array     # () reference chamber volume [m^3]
     bars: jax.Array           # (n_bars, 2) constraint-layer segments
     bar_l0: jax.Array         # (n_bars,) rest lengths [m]
-    bar_EA: jax.Array         # () axial stiffness of the layer [N]
+    bar_EA: jax.Array         # (n_bars,) axial stiffness of each segment's chain [N] (its share of the layer's)
     u_fixed: jax.Array        # (n_nodes, 3) prescribed displacement of the held nodes [m] (zero: clamped)
     tet_map: jax.Array        # (n_el, (3 n_en)^2) position in CSC data (nnz = dropped)
     face_map: jax.Array       # (n_faces, 18^2)
@@ -227,13 +228,54 @@ def _block_pairs(conn, dof_to_free, n_free):
     return np.unique(c[ok].astype(np.int64) * n_free + r[ok])
 
 
+def layer_bars(nodes: np.ndarray, layer, tol: float = 1e-9) -> tuple[np.ndarray, np.ndarray]:
+    """The constraint layer's segments: (bars (n_bars, 2) node pairs, share (n_bars,) [-]).
+
+    layer: node indices, either of one straight line or of a flat strip (the nodes of a face
+    within the layer's width). The nodes are grouped into lines along the layer's axis (its
+    longest extent) and each line becomes a chain of segments between neighbouring nodes. A
+    line's share of the layer's EA is its tributary width across the strip (trapezoid rule
+    over the lines' transverse positions, summing to 1): a bonded strip acts as a membrane,
+    which converges under mesh refinement, where a single constrained node line (a line load
+    on a continuum, logarithmically singular) would constrain less on every finer mesh."""
+    layer = np.asarray(layer, int)
+    if layer.size < 2:
+        return np.zeros((0, 2), int), np.zeros(0)
+    X = nodes[layer]
+    axis = int(np.argmax(np.ptp(X, axis=0)))
+    across = [b for b in range(3) if b != axis]
+    keys = np.round(X[:, across] / tol).astype(np.int64)
+    lines, which = np.unique(keys, axis=0, return_inverse=True)
+    which = which.reshape(-1)
+    if len(lines) == 1:
+        share_of_line = np.ones(1)
+    else:
+        spread = np.ptp(X[:, across], axis=0)
+        if np.min(spread) > tol:
+            raise ValueError("constraint layer: its nodes neither lie on one straight line nor on a flat strip "
+                             f"(they spread over {spread.round(6).tolist()} m across its axis)")
+        s = lines[:, int(np.argmax(spread))] * tol
+        order = np.argsort(s)
+        edges = np.r_[s[order][0], 0.5 * (s[order][1:] + s[order][:-1]), s[order][-1]]  # halfway between lines
+        share_of_line = np.zeros(len(s))
+        share_of_line[order] = np.diff(edges) / (edges[-1] - edges[0])
+    bars, share = [], []
+    for j in range(len(lines)):
+        idx = layer[which == j]
+        idx = idx[np.argsort(nodes[idx, axis], kind="stable")]
+        bars.append(np.stack([idx[:-1], idx[1:]], axis=1))
+        share.append(np.full(len(idx) - 1, share_of_line[j]))
+    return np.concatenate(bars).astype(int), np.concatenate(share)
+
+
 def build_model(mesh: Mesh, material="neo_hookean", pads: tuple = (),
                 constraint_EA: float = 0.0, prescribed: dict | None = None) -> Model:
     """Assemble the static model arrays of a checked mesh.
 
     mesh: with node set "clamped" (all components held) and/or symmetry sets fixed_x,
     fixed_y, fixed_z (one component held); optional face set "chamber", node set
-    "constraint_layer" (ordered polyline, needs constraint_EA [N] > 0) and point sets
+    "constraint_layer" (one straight node line, or the nodes of a flat strip: see `layer_bars`;
+    needs constraint_EA [N] > 0, the whole layer's axial stiffness) and point sets
     (embedded effectors). pads: Pad or FaceLoad specs, in the order of Params.forces.
     prescribed: node-set name -> displacement (3,) [m] those nodes are held at (all components;
     a non-zero clamp: a displacement-driven test). Newton and load stepping ramp the loads in
@@ -271,11 +313,11 @@ def build_model(mesh: Mesh, material="neo_hookean", pads: tuple = (),
     chamber = np.asarray(mesh.face_sets.get("chamber", np.zeros((0, 6), int)), int)
     if chamber.size and chamber.shape[1] != 6:
         raise MeshError("chamber faces must be TRI6 (use a TET10 mesh for pressure loads)")
-    layer = np.asarray(mesh.node_sets.get("constraint_layer", np.zeros(0, int)), int)
-    bars = np.stack([layer[:-1], layer[1:]], axis=1) if layer.size > 1 else np.zeros((0, 2), int)
+    bars, share = layer_bars(mesh.nodes, mesh.node_sets.get("constraint_layer", np.zeros(0, int)))
     clamped = np.zeros(n_nodes, bool)
     clamped[mesh.node_sets.get("clamped", [])] = True
-    bars = bars[~(clamped[bars[:, 0]] & clamped[bars[:, 1]])]  # segments fixed at both ends do nothing
+    moving = ~(clamped[bars[:, 0]] & clamped[bars[:, 1]])  # segments fixed at both ends do nothing
+    bars, share = bars[moving], share[moving]
     if len(bars) and constraint_EA <= 0:
         raise ValueError("a constraint layer needs constraint_EA > 0 [N]")
     bar_l0 = np.linalg.norm(mesh.nodes[bars[:, 1]] - mesh.nodes[bars[:, 0]], axis=1) if len(bars) else np.zeros(0)
@@ -309,7 +351,7 @@ def build_model(mesh: Mesh, material="neo_hookean", pads: tuple = (),
         qweights=jnp.asarray(qw), free=jnp.asarray(free), pad_weights=jnp.asarray(pad_w),
         pad_dirs=jnp.asarray(pad_d), nodal_volume=jnp.asarray(nodal_volume),
         chamber=jnp.asarray(chamber), chamber_v0=jnp.asarray(0.0), bars=jnp.asarray(bars),
-        bar_l0=jnp.asarray(bar_l0), bar_EA=jnp.asarray(float(constraint_EA)), u_fixed=jnp.asarray(u_fixed),
+        bar_l0=jnp.asarray(bar_l0), bar_EA=jnp.asarray(float(constraint_EA) * share), u_fixed=jnp.asarray(u_fixed),
         tet_map=jnp.asarray(_block_map(mesh.cells, dof_to_free, keys, n_free)),
         face_map=jnp.asarray(_block_map(chamber, dof_to_free, keys, n_free) if len(chamber) else empty_map),
         bar_map=jnp.asarray(_block_map(bars, dof_to_free, keys, n_free) if len(bars) else empty_map),
@@ -412,7 +454,7 @@ def _energy_without_body(model: Model, u: jax.Array, params: Params) -> jax.Arra
         e = e - params.scale * params.pressure * (chamber_volume(model, U) - model.chamber_v0)
     if model.bars.shape[0]:
         x = model.nodes + U
-        e = e + jnp.sum(jax.vmap(bar_energy, in_axes=(0, 0, None))(x[model.bars], model.bar_l0, model.bar_EA))
+        e = e + jnp.sum(jax.vmap(bar_energy)(x[model.bars], model.bar_l0, model.bar_EA))
     return e
 
 
@@ -463,8 +505,8 @@ def tangent_values(model: Model, u: jax.Array, params: Params) -> jax.Array:
         data = data.at[model.face_map.ravel()].add((-params.scale * params.pressure * Hf).ravel())
     if model.bars.shape[0]:
         x = model.nodes + U
-        Hb = jax.vmap(jax.hessian(lambda xb, l0: bar_energy(xb.reshape(2, 3), l0, model.bar_EA)))(
-            x[model.bars].reshape(model.bars.shape[0], -1), model.bar_l0)
+        Hb = jax.vmap(jax.hessian(lambda xb, l0, ea: bar_energy(xb.reshape(2, 3), l0, ea)))(
+            x[model.bars].reshape(model.bars.shape[0], -1), model.bar_l0, model.bar_EA)
         data = data.at[model.bar_map.ravel()].add(Hb.ravel())
     return data[:nnz]
 

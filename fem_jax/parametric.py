@@ -83,6 +83,9 @@ class FingerGeometry:
     def occupancy(self):
         return _finger_occupancy(self)
 
+    def layer_selector(self) -> dict:
+        return dict(line=dict(along="x", through=[0.0, self.width / 2, 0.0]))
+
 
 @dataclass(frozen=True)
 class BellowsFingerGeometry:
@@ -106,10 +109,12 @@ class BellowsFingerGeometry:
     end_wall: float = 0.0015      # the walls that unfold under pressure
     side_wall: float = 0.0015
     roof: float = 0.0015
-    channel_width: float = 0.004  # feed channel along x at mid-width
+    channel_width: float = 0.008  # feed channel along x at mid-width (as wide as the layer: the
+    #                               mesh then has node lines at the layer's edges)
     channel_height: float = 0.002
     channel_cover: float = 0.0015  # spine material over the channel under each gap
     marker_height: float = 0.0015  # markers on the side y = 0 near the layer
+    layer_width: float = 0.008    # the steel strip (0.2 x 8 mm) bonded to the bottom face
     sensor_length: float = 0.080
     n_sensor_points: int = 8
     layer_EA: float = 2e4         # as FingerGeometry.layer_EA
@@ -126,6 +131,11 @@ class BellowsFingerGeometry:
 
     def occupancy(self):
         return boxes_occupancy(*_bellows_boxes(self)[:2])
+
+    def layer_selector(self) -> dict:
+        # the strip's bottom-face nodes: a membrane, mesh-convergent (model.layer_bars)
+        lo, hi = (self.width - self.layer_width) / 2, (self.width + self.layer_width) / 2
+        return dict(box=dict(lo=[0.0, lo, 0.0], hi=[self.length, hi, 0.0]))
 
     @property
     def chamber_length(self) -> float:
@@ -345,7 +355,7 @@ def write_finger_device(g: FingerGeometry = FingerGeometry(), directory: Path | 
         dict(element="TET10", max_cell=list(max_cell), **({} if min_cell is None else dict(min_cell=min_cell))),
         dict(law="neo_hookean", **FINGER_MATERIAL, identify=["E", "scale"]),
         dict(clamped=dict(plane=dict(axis="x", at=0.0)),
-             constraint_layer=dict(line=dict(along="x", through=[0.0, g.width / 2, 0.0]))),
+             constraint_layer=g.layer_selector()),
         dict(chamber=dict(cavity="all")),
         dict(sensor=(sensor, "sensor points on the constraint layer"),
              markers=(markers, "camera markers on the side y = 0 at mid-base height, the last at the tip"),

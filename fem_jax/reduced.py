@@ -165,8 +165,7 @@ def load_energy(rm: ReducedModel, q: jax.Array, params: Params) -> jax.Array:
     dv = rm.vol_1 @ q + q @ rm.vol_2 @ q + jnp.einsum("ijk,i,j,k->", rm.vol_3, q, q, q)
     e = e - params.scale * params.pressure * dv
     if rm.bar_x0.shape[0]:
-        e = e + jnp.sum(jax.vmap(bar_energy, in_axes=(0, 0, None))(
-            rm.bar_x0 + _local(rm.bar_V, q, (2, 3)), rm.full.bar_l0, rm.full.bar_EA))
+        e = e + jnp.sum(jax.vmap(bar_energy)(rm.bar_x0 + _local(rm.bar_V, q, (2, 3)), rm.full.bar_l0, rm.full.bar_EA))
     return e
 
 
@@ -202,7 +201,7 @@ def reduced_tangent(rm: ReducedModel, q: jax.Array, params: Params) -> jax.Array
     K = K - params.scale * params.pressure * (2.0 * rm.vol_2 + 6.0 * rm.vol_3 @ q)  # exact volume Hessian
     if rm.bar_x0.shape[0]:
         x = (rm.bar_x0 + _local(rm.bar_V, q, (2, 3))).reshape(-1, 6)
-        Hb = jax.vmap(jax.hessian(lambda xb, l0: bar_energy(xb.reshape(2, 3), l0, rm.full.bar_EA)))(x, rm.full.bar_l0)
+        Hb = jax.vmap(jax.hessian(lambda xb, l0, ea: bar_energy(xb.reshape(2, 3), l0, ea)))(x, rm.full.bar_l0, rm.full.bar_EA)
         K = K + _project(rm.bar_V, Hb)
     return K
 

@@ -165,3 +165,26 @@ def test_bellows_finger_body_chambers_and_channel(tmp_path):
     gaps = sum(hi - lo for lo, hi in g.gaps()) * g.width * (g.height - g.spine)
     assert np.isclose(_volume(mesh), total - gaps - chambers - channel, rtol=1e-9)
     assert len(g.gaps()) == n - 1 and all(np.isclose(hi - lo, g.gap) for lo, hi in g.gaps())
+
+
+def test_layer_bars_of_a_line_and_of_a_strip():
+    """One node line is one chain carrying the whole EA; a strip's lines share it by their
+    tributary widths (trapezoid rule, summing to 1); a set that is neither is refused."""
+    from fem_jax.model import layer_bars
+
+    x = np.array([0.0, 0.01, 0.02, 0.03])
+    line = np.stack([x, np.full(4, 0.01), np.zeros(4)], 1)
+    bars, share = layer_bars(line[[2, 0, 3, 1]], np.arange(4))  # any order: chained along x
+    assert bars.tolist() == [[1, 3], [3, 0], [0, 2]] and np.allclose(share, 1.0)
+    ys = np.array([0.006, 0.008, 0.010, 0.014])  # uneven spacing across the strip
+    strip = np.array([[xi, yi, 0.0] for yi in ys for xi in x])
+    bars, share = layer_bars(strip, np.arange(len(strip)))
+    assert len(bars) == 4 * 3
+    assert np.allclose(strip[bars[:, 0], 1], strip[bars[:, 1], 1])  # every segment runs along x
+    assert np.allclose(strip[bars[:, 1], 0] - strip[bars[:, 0], 0], 0.01)
+    by_line = {round(y, 6): s for y, s in zip(strip[bars[:, 0], 1], share)}
+    assert np.allclose([by_line[round(y, 6)] for y in ys], np.array([1.0, 2.0, 3.0, 2.0]) / 8)
+    bent = strip.copy()
+    bent[:, 2] = bent[:, 1] ** 2  # not flat
+    with pytest.raises(ValueError, match="flat strip"):
+        layer_bars(bent, np.arange(len(bent)))
