@@ -23,7 +23,6 @@ What it measures (results/finger_design/finger_design.json, .md and .png):
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import sys
 import time
@@ -87,6 +86,37 @@ def solve(model, dev, pressure: float, pad: str | None, force: float, u0=None):
     params = dv.device_params(model, dev, pressure=pressure, forces=forces)
     res = fj.equilibrium(model, params, u0)
     return params, res, fj.full_displacement(model, res.u)
+
+
+def lowest_eigenvalue(model, u, params) -> float:
+    """Smallest eigenvalue [N/m] of the tangent K(u) on the free DOFs (shift-invert Lanczos
+    about 0): positive on a stable equilibrium path; it falls through zero where the path
+    bifurcates or reaches a limit point, which a Newton solve can step over unnoticed."""
+    import scipy.sparse.linalg as spla
+
+    from fem_jax.linsolve import csc_matrix
+
+    K = csc_matrix(model.static, np.asarray(fj.tangent_values(model, u, params)))
+    return float(spla.eigsh(K, k=1, sigma=0.0, which="LM", return_eigenvectors=False)[0])
+
+
+def stability_table(model, dev, force: float = 5.0, progress=print) -> list[dict]:
+    """The tangent's lowest eigenvalue at rest, at full pressure and at `force` on each contact
+    point at zero and full pressure (one mesh; a load path from rest to each)."""
+    rows = []
+    for pressure in (0.0, dev.pressure_range[1]):
+        for pad in (None, *dev.contact_pads):
+            if pad is None and pressure == 0.0:
+                params, res, _ = solve(model, dev, 0.0, None, 0.0)
+            else:
+                params, res, _ = solve(model, dev, pressure, pad, force if pad else 0.0)
+            lam = lowest_eigenvalue(model, res.u, params) if bool(res.converged) else math.nan
+            rows.append(dict(pressure_Pa=pressure, pad=pad, force_N=force if pad else 0.0,
+                             converged=bool(res.converged), lowest_eigenvalue_N_per_m=lam))
+            progress(f"  stability p={pressure:.0f} Pa {pad or 'no contact'}: lowest eigenvalue {lam:.4g} N/m")
+    for r in rows:  # against the unloaded body's (its softest mode: bending across the width)
+        r["relative_to_rest"] = r["lowest_eigenvalue_N_per_m"] / rows[0]["lowest_eigenvalue_N_per_m"]
+    return rows
 
 
 def force_for_shape(model, dev, params, target, pressure: float, pad: str) -> tuple[float, str]:
@@ -169,8 +199,9 @@ def observed_order(h, q) -> float | None:
     return 0.5 * (lo + hi)
 
 
-def convergence_table(dev, meshes: dict, progress=print) -> dict:
-    """meshes: label -> mesh options of device_model, coarsest first, the reference last."""
+def convergence_table(dev, meshes: dict, cases=None, progress=print) -> dict:
+    """meshes: label -> mesh options of device_model, coarsest first, the reference last;
+    cases: labels of load_cases to run (default all)."""
     models, solves = {}, {}
     for label, opts in meshes.items():
         t = time.time()
@@ -179,6 +210,8 @@ def convergence_table(dev, meshes: dict, progress=print) -> dict:
     ref = list(meshes)[-1]
     rows = []
     for case, pressure, pad, force in load_cases(dev):
+        if cases and case not in cases:
+            continue
         row = dict(case=case, meshes={})
         for label, model in models.items():
             t = time.time()
@@ -233,6 +266,14 @@ def markdown(result: dict) -> str:
                   for s in d["pressure_sweep"]]
         lines += ["", f"Usable sweep: >= {d['usable_sweep_mm']:.2f} mm; smallest pressure scale giving it at 1.8 kPa: "
                       f"{d['smallest_usable_scale']}", ""]
+    if "stability" in result:
+        lines += ["## Stability: the tangent's lowest eigenvalue (the device file's mesh)", "",
+                  "| pressure [kPa] | load | converged | lowest eigenvalue [N/m] | relative to rest |", "|---|---|---|---|---|"]
+        for r in result["stability"]:
+            load = f"{r['force_N']:g} N at {r['pad']}" if r["pad"] else "none"
+            lines.append(f"| {r['pressure_Pa'] / 1e3:g} | {load} | {'yes' if r['converged'] else 'NO'} | "
+                         f"{r['lowest_eigenvalue_N_per_m']:.4g} | {r['relative_to_rest']:.3f} |")
+        lines += [""]
     if "convergence" in result:
         c = result["convergence"]
         labels = list(c["dofs"])
@@ -283,12 +324,13 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--device", default="finger_bellows", help="a bellows finger device (default: the shipped one)")
     ap.add_argument("--out", type=Path, default=Path("results/finger_design"))
-    ap.add_argument("--only", choices=("design", "convergence"))
+    ap.add_argument("--only", choices=("design", "convergence", "stability"))
     ap.add_argument("--refine", type=int, default=2, help="reference mesh: the grid's cells split this many times")
     ap.add_argument("--reference-cell", type=float, default=None,
                     help="reference mesh: largest cell [m] before refining (default: the device file's)")
     ap.add_argument("--middle-cell", type=float, default=None, help="a middle mesh's largest cell [m] (for the order)")
     ap.add_argument("--search-to", type=float, default=10.0, help="largest push [N] of the failure search")
+    ap.add_argument("--cases", nargs="*", help="convergence: only these load cases (labels as printed)")
     args = ap.parse_args(argv)
     dev = dv.load(args.device)
     g = pm.BellowsFingerGeometry()
@@ -304,7 +346,10 @@ def main(argv=None) -> int:
     t0 = time.time()
     if args.only in (None, "convergence"):
         print("convergence table", flush=True)
-        result["convergence"] = convergence_table(dev, meshes)
+        result["convergence"] = convergence_table(dev, meshes, args.cases)
+    if args.only in (None, "stability"):
+        print("stability (the device file's mesh)", flush=True)
+        result["stability"] = stability_table(dv.device_model(dev), dev)
     if args.only in (None, "design"):
         print("design table (reference mesh)", flush=True)
         result["design"] = design_table(dv.device_model(dev, **ref_opts), dev, g, args.search_to)

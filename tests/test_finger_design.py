@@ -45,3 +45,13 @@ def test_observed_order_recovers_a_known_order():
     for p in (0.9, 2.0, 3.1):
         assert np.isclose(fd.observed_order(h, 2.0 + 0.3 * h ** p), p, atol=1e-6)
     assert fd.observed_order(h, [1.0, 1.2, 1.0]) is None  # oscillating: no asymptotic range
+
+
+def test_lowest_eigenvalue_is_the_tangents(small_finger, small_finger_dev):
+    """Shift-invert Lanczos finds the smallest eigenvalue of the assembled tangent (dense check)."""
+    from fem_jax.linsolve import csc_matrix
+
+    params, res, _ = fd.solve(small_finger, small_finger_dev, 5e3, small_finger.static.pad_names[0], 0.5)
+    assert bool(res.converged)
+    K = csc_matrix(small_finger.static, np.asarray(fj.tangent_values(small_finger, res.u, params))).toarray()
+    assert np.isclose(fd.lowest_eigenvalue(small_finger, res.u, params), np.linalg.eigvalsh(K)[0], rtol=1e-8)
