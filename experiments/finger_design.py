@@ -139,8 +139,8 @@ def design_table(model, dev, g, search_to: float, progress=print) -> dict:
         _, res0, U0 = solve(model, dev, pressure, None, 0.0)
         for pad in dev.contact_pads:
             rows, u, failed_at = [], res0.u, None
-            for f in np.arange(1.0, search_to + 0.5, 1.0):
-                _, res, U = solve(model, dev, pressure, pad, float(f), u)
+            for f in np.arange(0.0, search_to + 0.5, 1.0):
+                _, res, U = (None, res0, U0) if f == 0 else solve(model, dev, pressure, pad, float(f), u)
                 ok = bool(res.converged)
                 gap = bellows_gaps(model, U, g).min() if ok else math.nan
                 tip = tip_deflection(model, U) if ok else np.full(3, math.nan)
@@ -154,7 +154,7 @@ def design_table(model, dev, g, search_to: float, progress=print) -> dict:
                 u = res.u
             upto5 = [r for r in rows if r["force_N"] <= 5.0]
             paths.append(dict(pressure_Pa=pressure, pad=pad, rows=rows, fails_at=failed_at,
-                              ok_to_5N=len(upto5) == 5 and all(r["converged"] and r["min_gap_mm"] > 0 for r in upto5)))
+                              ok_to_5N=len(upto5) == 6 and all(r["converged"] and r["min_gap_mm"] > 0 for r in upto5)))
             progress(f"  path p={pressure:.0f} Pa {pad}: 5 N tip {upto5[-1]['tip_deflection_mm'] if upto5 else 'n/a'} mm, "
                      f"min gap {min(r['min_gap_mm'] for r in upto5) if upto5 else 'n/a'} mm, first failure "
                      f"{failed_at or f'none up to {search_to:g} N'}")
@@ -305,9 +305,13 @@ def plot(result: dict, path: Path) -> None:
     fig, (a, b) = plt.subplots(1, 2, figsize=(11, 4.2))
     for p in paths:
         rows = [r for r in p["rows"] if r["converged"]]
+        if rows[0]["force_N"] > 0:  # a result written before the 0 N row was kept: the pressure alone's
+            alone = [s for s in result["design"]["pressure_sweep"] if s["pressure_Pa"] == p["pressure_Pa"]]
+            rows = [dict(force_N=0.0, tip_deflection_mm=alone[0]["tip_deflection_mm"] if alone else 0.0,
+                         min_gap_mm=alone[0]["min_gap_mm"] if alone else math.nan)] + rows
         style = "-" if p["pressure_Pa"] == 0 else "--"
         lab = f"{p['pad']}, {p['pressure_Pa'] / 1e3:g} kPa"
-        a.plot([0] + [r["force_N"] for r in rows], [0] + [r["tip_deflection_mm"] for r in rows], style, marker="o", ms=3, label=lab)
+        a.plot([r["force_N"] for r in rows], [r["tip_deflection_mm"] for r in rows], style, marker="o", ms=3, label=lab)
         b.plot([r["force_N"] for r in rows], [r["min_gap_mm"] for r in rows], style, marker="o", ms=3, label=lab)
     a.axvline(5, color="k", lw=0.6)
     b.axvline(5, color="k", lw=0.6)

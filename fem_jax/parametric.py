@@ -122,7 +122,7 @@ class BellowsFingerGeometry:
     pad_positions: tuple = (0.020, 0.0425, 0.065, 0.080)
     # DESIGN.md's pressures (0-1.8 kPa; sweeps 0-2 kPa) times this factor [-], the smallest that
     # moves the tip by >= 20x the marker noise at 1.8 kPa (measured: meshes/README.md)
-    pressure_scale: float = 4.0
+    pressure_scale: float = 3.0
 
     @property
     def description(self) -> str:
