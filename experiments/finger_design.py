@@ -23,6 +23,7 @@ What it measures (results/finger_design/finger_design.json, .md and .png):
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import sys
 import time
@@ -199,6 +200,45 @@ def observed_order(h, q) -> float | None:
     return 0.5 * (lo + hi)
 
 
+def order_from_families(a: tuple[float, float], b: tuple[float, float], ratio: float = 2.0):
+    """(order p, extrapolated q*) from two nested families, each a (coarse, fine) pair refined
+    by `ratio`: the p at which both families' Richardson extrapolations
+    q* = fine + (fine - coarse) / (ratio^p - 1) agree; None when no p in (0.05, 8) makes them."""
+    (a0, a1), (b0, b1) = a, b
+    gap = lambda p: (a1 + (a1 - a0) / (ratio ** p - 1)) - (b1 + (b1 - b0) / (ratio ** p - 1))
+    lo, hi = 0.05, 8.0
+    if not gap(lo) * gap(hi) < 0:  # no sign change (identical families agree at every p)
+        return None
+    for _ in range(80):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if gap(lo) * gap(mid) > 0 else (lo, mid)
+    p = 0.5 * (lo + hi)
+    return p, b1 + (b1 - b0) / (ratio ** p - 1)
+
+
+def families_report(paths: list[Path]) -> str:
+    """The order and extrapolated tip deflection per load case shared by two convergence results,
+    each of a mesh and its own refinement (the first and last meshes of each are used)."""
+    fams = []
+    for path in paths:
+        c = json.loads(Path(path).read_text())["convergence"]
+        first, last = list(c["dofs"])[0], c["reference"]
+        fams.append({r["case"]: (r["meshes"][first]["tip_deflection_mm"], r["meshes"][last]["tip_deflection_mm"])
+                     for r in c["rows"]})
+    lines = ["| case | order | extrapolated tip [mm] | errors of the four meshes vs it |", "|---|---|---|---|"]
+    for case in fams[0]:
+        if case not in fams[1]:
+            continue
+        got = order_from_families(fams[0][case], fams[1][case])
+        if got is None:
+            lines.append(f"| {case} | not resolved | — | — |")
+            continue
+        p, q = got
+        errs = " / ".join(f"{100 * (v - q) / q:+.1f} %" for v in sorted([*fams[0][case], *fams[1][case]]))
+        lines.append(f"| {case} | {p:.2f} | {q:.3f} | {errs} |")
+    return "\n".join(lines) + "\n"
+
+
 def convergence_table(dev, meshes: dict, cases=None, progress=print) -> dict:
     """meshes: label -> mesh options of device_model, coarsest first, the reference last;
     cases: labels of load_cases to run (default all)."""
@@ -335,7 +375,12 @@ def main(argv=None) -> int:
     ap.add_argument("--middle-cell", type=float, default=None, help="a middle mesh's largest cell [m] (for the order)")
     ap.add_argument("--search-to", type=float, default=10.0, help="largest push [N] of the failure search")
     ap.add_argument("--cases", nargs="*", help="convergence: only these load cases (labels as printed)")
+    ap.add_argument("--order", nargs=2, type=Path, metavar="JSON",
+                    help="print the order from two convergence results of nested families, then stop")
     args = ap.parse_args(argv)
+    if args.order:
+        print(families_report(args.order))
+        return 0
     dev = dv.load(args.device)
     g = pm.BellowsFingerGeometry()
     if dev.path.resolve() != (pm.SHIPPED_DIR / "finger_bellows.toml").resolve():

@@ -22,7 +22,7 @@ import json
 import sys
 from pathlib import Path
 
-from experiments.record import add_source_args, open_bench
+from experiments.record import add_source_args, journal_path_for, open_bench
 
 
 def plot(frames_file: Path, png: Path) -> None:
@@ -77,7 +77,7 @@ def main(argv=None) -> int:
 
     if a.out.exists():
         ap.error(f"--out {a.out}: exists; the output of a run is never overwritten")
-    reader, dev, journal, camera = open_bench(a, a.out.with_name(a.out.name + ".journal"), a.session, "hand")
+    reader, dev, journal, camera = open_bench(a, journal_path_for(a.out), a.session, "hand")
     reg, mp, _ = idf.load_calibration(a.calibration, dev)
     schedule = None
     if dev.contact == "one":

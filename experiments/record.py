@@ -60,6 +60,11 @@ def add_source_args(ap: argparse.ArgumentParser, required: bool = True) -> None:
     ap.add_argument("--duration", type=float, default=None, help="stop after this many seconds (default: Ctrl-C)")
 
 
+def journal_path_for(out: Path) -> Path:
+    """The journal beside an output path: `<out>.journal`."""
+    return out.with_name(out.name + ".journal")
+
+
 def open_bench(a, journal_path: Path | None, session: str, protocol: str):
     """(reader, device, journal or None, camera tuple or None) from the parsed arguments."""
     from calibration.board import BoardReader
@@ -101,7 +106,7 @@ def main(argv=None) -> int:
             ap.error(f"--{need.replace('_', '-')} is required to record (a dataset has a camera stream)")
     if a.out.exists():
         ap.error(f"--out {a.out}: exists; a recording is never overwritten")
-    journal_path = a.out.with_name(a.out.name + ".journal")
+    journal_path = journal_path_for(a.out)
     reader, dev, journal, camera = open_bench(a, journal_path, a.session, a.protocol)
     print(f"recording {dev.id} from {a.port} into {journal_path} (Ctrl-C to stop)", file=sys.stderr)
     summary = run_bench(reader, journal=journal, camera=camera, duration_s=a.duration)

@@ -153,7 +153,7 @@ STRIP_MAX_CELL = (0.006, 0.010, 0.002)
 STRIP_MIN_CELL = 0.001
 FINGER_MAX_CELL = (0.010, 0.009, 0.0105)
 FINGER_MIN_CELL = None
-BELLOWS_MAX_CELL = (0.010, 0.010, 0.010)  # every wall one quadratic element thick
+BELLOWS_MAX_CELL = (0.005, 0.005, 0.005)  # walls one quadratic element thick, cells <= 5 mm: meshes/README.md
 
 STRIP_MATERIAL = dict(E=30e6, nu=0.45, density=1200.0)   # TPU 95A, anchors.md range 24-247 MPa
 FINGER_MATERIAL = dict(E=1.37e6, nu=0.45, density=1100.0)  # the paper's identified E

@@ -55,3 +55,12 @@ def test_lowest_eigenvalue_is_the_tangents(small_finger, small_finger_dev):
     assert bool(res.converged)
     K = csc_matrix(small_finger.static, np.asarray(fj.tangent_values(small_finger, res.u, params))).toarray()
     assert np.isclose(fd.lowest_eigenvalue(small_finger, res.u, params), np.linalg.eigvalsh(K)[0], rtol=1e-8)
+
+
+def test_order_from_two_nested_families():
+    """Two families refined 2x, q = q* + C h^p with their own C and h: the order and q* come back."""
+    q_star, p = 20.0, 1.3
+    fam = lambda C, h: (q_star - C * h ** p, q_star - C * (h / 2) ** p)
+    got_p, got_q = fd.order_from_families(fam(3.0, 1.0), fam(2.0, 0.7))
+    assert np.isclose(got_p, p, atol=1e-6) and np.isclose(got_q, q_star, atol=1e-6)
+    assert fd.order_from_families((1.0, 2.0), (1.0, 2.0)) is None  # identical families fix no order

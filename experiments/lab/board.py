@@ -195,6 +195,10 @@ class BoardEmulator:
                 seq[stream] += 1
                 if time.monotonic() - due > 0.25:  # a stall or unplug ran past it: never sent
                     continue
+                saturate = pending is not None and pending.kind == "saturated" and stream == "sensor"
+                if saturate:
+                    values = values.copy()
+                    values[0] = 2 ** int(pending.size) - 1
                 line = format_board_line(stream, k, t_board + rep * self.duration + jump, values).encode()
                 complete = True
                 if pending is not None:
@@ -205,10 +209,6 @@ class BoardEmulator:
                         i = line.index(b",", 3) + 1  # the first digit of t_us
                         line = line[:i] + bytes([ord("0") + (line[i] - ord("0") + 1) % 10]) + line[i + 1:]
                         complete = False
-                    elif pending.kind == "saturated" and stream == "sensor":
-                        values = values.copy()
-                        values[0] = 2 ** int(pending.size) - 1
-                        line = format_board_line(stream, k, t_board + rep * self.duration + jump, values).encode()
                     elif pending.kind == "truncated":
                         line = line[:len(line) // 2]
                         complete = False
