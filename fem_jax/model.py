@@ -244,23 +244,30 @@ def layer_bars(nodes: np.ndarray, layer, tol: float = 1e-9) -> tuple[np.ndarray,
     X = nodes[layer]
     axis = int(np.argmax(np.ptp(X, axis=0)))
     across = [b for b in range(3) if b != axis]
-    keys = np.round(X[:, across] / tol).astype(np.int64)
-    lines, which = np.unique(keys, axis=0, return_inverse=True)
+
+    def clusters(v):  # coordinates within tol of their neighbour are one position
+        order = np.argsort(v, kind="stable")
+        ids = np.empty(len(v), int)
+        ids[order] = np.cumsum(np.r_[0, np.diff(v[order]) > tol])
+        return ids
+
+    _, which = np.unique(np.stack([clusters(X[:, b]) for b in across], 1), axis=0, return_inverse=True)
     which = which.reshape(-1)
-    if len(lines) == 1:
+    n_lines = int(which.max()) + 1
+    if n_lines == 1:
         share_of_line = np.ones(1)
     else:
         spread = np.ptp(X[:, across], axis=0)
         if np.min(spread) > tol:
             raise ValueError("constraint layer: its nodes neither lie on one straight line nor on a flat strip "
                              f"(they spread over {spread.round(6).tolist()} m across its axis)")
-        s = lines[:, int(np.argmax(spread))] * tol
+        s = np.bincount(which, X[:, across[int(np.argmax(spread))]]) / np.bincount(which)  # each line's position
         order = np.argsort(s)
         edges = np.r_[s[order][0], 0.5 * (s[order][1:] + s[order][:-1]), s[order][-1]]  # halfway between lines
         share_of_line = np.zeros(len(s))
         share_of_line[order] = np.diff(edges) / (edges[-1] - edges[0])
     bars, share = [], []
-    for j in range(len(lines)):
+    for j in range(n_lines):
         idx = layer[which == j]
         idx = idx[np.argsort(nodes[idx, axis], kind="stable")]
         bars.append(np.stack([idx[:-1], idx[1:]], axis=1))

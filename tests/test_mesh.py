@@ -188,3 +188,13 @@ def test_layer_bars_of_a_line_and_of_a_strip():
     bent[:, 2] = bent[:, 1] ** 2  # not flat
     with pytest.raises(ValueError, match="flat strip"):
         layer_bars(bent, np.arange(len(bent)))
+
+
+def test_layer_bars_group_nodes_within_the_tolerance():
+    """Coordinates a round-off apart (a mesh from another tool) are one line, not several."""
+    from fem_jax.model import layer_bars
+
+    x = np.linspace(0.0, 0.03, 7)
+    line = np.stack([x, 0.01 + np.array([0, 4e-10, -3e-10, 6e-10, 0, -6e-10, 1e-10]), np.zeros(7)], 1)
+    bars, share = layer_bars(line, np.arange(7))
+    assert bars.tolist() == [[i, i + 1] for i in range(6)] and np.allclose(share, 1.0)
