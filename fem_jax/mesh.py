@@ -158,7 +158,7 @@ def graded_subdivision(lo: float, hi: float, max_cell: float, min_cell: float | 
         h *= growth
     middle = L - ends * sum(side)
     n_mid = int(np.ceil(middle / max_cell - 1e-9)) if middle > 1e-12 * L else 0
-    sizes = (side if at_lo else []) + [middle / n_mid] * n_mid + (side[::-1] if at_hi else [])
+    sizes = (side if at_lo else []) + ([middle / n_mid] * n_mid if n_mid else []) + (side[::-1] if at_hi else [])
     sizes = np.array(sizes)
     return lo + np.cumsum(sizes * (L / sizes.sum()))
 
