@@ -1,10 +1,11 @@
 """Design study of the bellows finger (fem_jax.parametric.BellowsFingerGeometry, issue 15).
 
-    python -m experiments.finger_design                  # design table + convergence table
-    python -m experiments.finger_design --only design    # one of the two
-    python -m experiments.finger_design --refine 2 --reference-cell 0.007
+    python -m experiments.finger_design                    # all three tables
+    python -m experiments.finger_design --only design      # or stability, or convergence
+    python -m experiments.finger_design --only convergence --cases "5 N at x80mm"
+    python -m experiments.finger_design --order A.json B.json   # order from two nested families
 
-What it measures (results/finger_design/finger_design.json, .md and .png):
+What it measures (results/finger_design/finger_design[_ONLY].json, .md, and a .png of the pushes):
 
 - **Design table**, on the reference mesh: pushes of 0-5 N at each contact point at zero and at
   full pressure, each a load path in 1 N steps (warm-started): converged or not, the tip
@@ -13,12 +14,17 @@ What it measures (results/finger_design/finger_design.json, .md and .png):
   5 N up to --search-to to find where it first fails (Newton stops, or a gap closes). Then the
   pressure sweep: tip motion at DESIGN.md's 1.8 kPa and at 1.8 kPa x the design's pressure
   scale, against 20x the tracker's 0.025 mm.
+- **Stability**, on the device file's mesh: the tangent's lowest eigenvalue at 5 N on each
+  contact point, with and without pressure, against the unloaded body's (no bifurcation on
+  the way while it stays positive and near it).
 - **Convergence table**: the device file's mesh (the estimator's), optionally a middle one, and
   the reference (its grid refined --refine times in every direction, from --reference-cell),
   at the protocols' load cases (pressure alone; each contact point at 5 N without and with
   nominal pressure; the nominal load): the tip deflection's error against the reference, and
   the contact force error for a given shape -- the estimator on the coarse mesh fed the
-  reference's readout at the known pressure. The order is measured from the three meshes.
+  reference's readout at the known pressure. With a middle mesh it prints an order from the
+  three meshes (meaningful only if they are nested); --order takes two convergence results,
+  each a mesh and its own refinement, and finds the order at which both extrapolate alike.
 """
 from __future__ import annotations
 
