@@ -267,13 +267,12 @@ def convergence_table(dev, meshes: dict, cases=None, progress=print) -> dict:
                                         tip_deflection_mm=1e3 * float(np.linalg.norm(tip_deflection(model, U))))
         q_ref = row["meshes"][ref]["tip_deflection_mm"]
         ref_model, (ref_params, _, ref_U) = models[ref], solves[ref]
+        if pad is not None:  # the reference's shape, read as the estimator reads it (same physical points)
+            target = readout(ref_model, dv.device_spec(ref_model, dev, ref_params, pads=(pad,)), ref_U)
         for label, model in models.items():
             m = row["meshes"][label]
             m["tip_error_pct"] = 100 * (m["tip_deflection_mm"] - q_ref) / q_ref
             if pad is not None and label != ref:
-                # the reference's shape, read as the estimator reads it (same physical points)
-                spec_ref = dv.device_spec(ref_model, dev, ref_params, pads=(pad,))
-                target = readout(ref_model, spec_ref, ref_U)
                 f_est, status = force_for_shape(model, dev, solves[label][0], target, pressure, pad)
                 m.update(force_for_shape_N=f_est, force_error_pct=100 * (f_est - force) / force, estimate_status=status)
         rows.append(row)

@@ -81,7 +81,9 @@ class FingerGeometry:
                 "over a base with a steel constraint layer, clamped at x = 0")
 
     def occupancy(self):
-        return _finger_occupancy(self)
+        chamber = ((self.end_wall, self.side_wall, self.base_thickness),
+                   (self.length - self.end_wall, self.width - self.side_wall, self.height - self.roof))
+        return boxes_occupancy([((0, 0, 0), (self.length, self.width, self.height))], [chamber])
 
     def layer_selector(self) -> dict:
         return dict(line=dict(along="x", through=[0.0, self.width / 2, 0.0]))
@@ -171,15 +173,6 @@ def write_strip_stl(g: StripGeometry = StripGeometry(), path: Path | None = None
     path = Path(path or SHIPPED_DIR / "strip.stl")
     boxes_to_stl([0, g.length], [0, g.width], [0, g.thickness], np.ones((1, 1, 1), bool), path)
     return path
-
-
-def _finger_occupancy(g: FingerGeometry):
-    xs = np.array([0, g.end_wall, g.length - g.end_wall, g.length])
-    ys = np.array([0, g.side_wall, g.width - g.side_wall, g.width])
-    zs = np.array([0, g.base_thickness, g.height - g.roof, g.height])
-    solid = np.ones((3, 3, 3), bool)
-    solid[1, 1, 1] = False  # the chamber
-    return xs, ys, zs, solid
 
 
 def boxes_occupancy(solids, voids):

@@ -30,7 +30,7 @@ def test_finger_chamber_is_closed_and_has_the_cavity_volume(tmp_path):
     model = fj.build_model(mesh, "linear", constraint_EA=g.layer_EA)
     cavity = (g.length - 2 * g.end_wall) * (g.width - 2 * g.side_wall) * (g.height - g.roof - g.base_thickness)
     assert np.isclose(float(model.chamber_v0), cavity, rtol=1e-9)  # normals out of the cavity
-    xs, ys, zs, solid = pm._finger_occupancy(g)
+    xs, ys, zs, solid = g.occupancy()
     cell_vol = np.einsum("i,j,k->ijk", np.diff(xs), np.diff(ys), np.diff(zs))
     assert np.isclose(_volume(mesh), cell_vol[solid].sum(), rtol=1e-9)
     layer = mesh.nodes[mesh.node_sets["constraint_layer"]]
