@@ -1,10 +1,13 @@
 """Benchmark of the per-frame estimator on a smoothly varying sequence of each device.
 
     python -m experiments.bench_estimate [--frames 300] [--qp clarabel] [--devices strip finger]
-                                         [--reduced-qp jax] [--no-reduced]
+                                         [--reduced-qp jax] [--no-reduced] [--finger-device finger_bellows]
+                                         [--box-samples 16]
 
-Ground truth comes from the forward model on the same mesh: the finger under a pressure ramp
-(0 -> 1.5 kPa x pressure scale) with a contact force rising to 5 N and back at its mid pad; the
+Ground truth comes from the forward model on the same mesh: the finger (--finger-device: the
+shipped "finger", "finger_bellows" or a device file) under a pressure ramp (0 -> 1.5/1.8 of its
+nominal pressure: the paper's 1.5 of its 1.8 kPa) with a contact force rising to 5 N and back
+at its nominal pad; the
 strip pushed by two forces at points that are *not* the estimator's pads (x = 50 mm and
 100 mm, on the opposite face, so both signs occur); the estimator uses the well-posed five of
 the paper's six pads (devices.STRIP_WELL_POSED_PADS; the six's condition is reported too). Prints one JSON object per device:
@@ -17,7 +20,9 @@ Each device then gets a second row, "<device> (reduced)": the same sequence, spe
 estimated on a reduced-order model of the same mesh (`fem_jax.reduced`: POD + ECSW, trained on
 full-order equilibria at actuation samples uniform in the estimator's box -- the strip's
 shrunk to its working range -- never on the sequence), with its modes, kept quadrature
-points, training time, and its estimate's distance to the full model's (tip, force).
+points, training time, its estimate's distance to the full model's (tip, force) along the
+sequence, and over the estimator's whole box (`fem_jax.reduced.error_over_box`, --box-samples
+actuation values off the training samples: box_markers_max_pct_of_length, box_force_max_pct_of_5N).
 
 A third row, "<device> (reduced, batched)", runs the batched reduced chain (`fem_jax.batch`)
 on the sequence resampled to --batch-frames frames (targets interpolated between the truth
@@ -116,9 +121,10 @@ def _summary(device, model, spec, params, results, wall, U_true, extra=None):
     return row
 
 
-def _reduced_row(device, model, spec, params, targets, known, U_true, full_results, train_kw, extra_fn=None):
+def _reduced_row(device, model, spec, params, targets, known, U_true, full_results, train_kw, extra_fn=None,
+                 box_samples=0):
     """Train a reduced model for spec, run the same sequence on it, summarise against the
-    truth and against the full model's estimates."""
+    truth, against the full model's estimates and (box_samples > 0) over the estimator's box."""
     from fem_jax import reduced as rd
     t = time.perf_counter()
     rm = rd.build_reduced(model, spec, params, **train_kw)
@@ -133,6 +139,12 @@ def _reduced_row(device, model, spec, params, targets, known, U_true, full_resul
                  pod_error=rm.static.pod_error, ecsw_error=rm.static.ecsw_error,
                  tip_vs_full_estimate_pct_of_length=round(100 * float(np.linalg.norm(tip_red - tip_full, axis=1).max()) / length, 5))
     extra.update(extra_fn(results) if extra_fn else {})
+    if box_samples:
+        box = rd.error_over_box(rm, spec, params, box_samples, progress=True)
+        forces = [v for a, v in box["unknown_max_abs"].items() if a in model.static.pad_names]
+        extra.update(box_samples=box_samples, box_failed=len(box["failed"]),
+                     box_markers_max_pct_of_length=round(box["markers_max_pct_of_length"], 5),
+                     box_force_max_pct_of_5N=round(100 * max(forces) / 5.0, 5) if forces else None)
     return _summary(f"{device} (reduced)", model, spec, params, results, wall, U_true, extra), rm
 
 
@@ -232,22 +244,23 @@ def _batch_row(device, model, rm, spec, params, targets, known, markers_true, fo
     return row
 
 
-def bench_finger(frames, qp, reduced_qp=None, batch_frames=1000, chunk=None):
-    dev = dv.load("finger")
+def bench_finger(frames, qp, reduced_qp=None, batch_frames=1000, chunk=None, device="finger", box_samples=0):
+    dev = dv.load(device)
     model = dv.device_model(dev)
     p = dv.device_params(model, dev)
-    spec = dv.device_spec(model, dev, p, pads="x42mm", qp=qp)
+    pad = dv.nominal_pad(dev)
+    spec = dv.device_spec(model, dev, p, pads=pad, qp=qp)
     s = np.linspace(0, 1, frames)
-    pressure = 1.5e3 * pm.FINGER_PRESSURE_SCALE * np.minimum(1.0, 3 * s)
+    pressure = dev.nominal["pressure"] * (1.5 / 1.8) * np.minimum(1.0, 3 * s)
     force = 5.0 * np.clip(np.sin(np.pi * (s - 0.3) / 0.6), 0, None) * (s > 0.3) * (s < 0.9)
-    j = model.static.pad_names.index("x42mm")
+    j = model.static.pad_names.index(pad)
     truth = lambda k: p._replace(pressure=jnp.asarray(pressure[k]), forces=p.forces.at[j].set(force[k]))
     U_true = _truth_sequence(model, truth, frames)
     targets = [np.asarray(inv.readout(model, spec, U)) for U in U_true]
     known = pressure[:, None]
     results, wall = _timed_sequence(model, spec, p, targets, known)
     f_est = np.array([float(r.lam[1]) for r in results])
-    row = _summary("finger", model, spec, p, results, wall, U_true,
+    row = _summary(dev.id, model, spec, p, results, wall, U_true,
                    dict(force_error_pct=round(100 * float(np.mean(np.abs(f_est - force))) / 5.0, 5)))
     row["profile"] = _profile(model, spec, truth(frames // 2), results[frames // 2].u)
     rows = [row]
@@ -258,17 +271,17 @@ def bench_finger(frames, qp, reduced_qp=None, batch_frames=1000, chunk=None):
                         force_vs_full_estimate_pct=round(100 * float(np.max(np.abs(f - f_est))) / 5.0, 5))
 
         rspec = dataclasses.replace(spec, qp=reduced_qp)
-        row, rm = _reduced_row("finger", model, rspec, p, targets, known, U_true, results,
-                               dv.reduced_training(dev), force_err)
+        row, rm = _reduced_row(dev.id, model, rspec, p, targets, known, U_true, results,
+                               dv.reduced_training(dev), force_err, box_samples)
         rows.append(row)
         if batch_frames:
             markers = np.array([np.asarray(fj.effector_positions(model, U, "markers")) for U in U_true])
-            rows.append(_batch_row("finger", model, rm, rspec, p, targets, known, markers, force, 1, batch_frames, chunk))
+            rows.append(_batch_row(dev.id, model, rm, rspec, p, targets, known, markers, force, 1, batch_frames, chunk))
     return rows
 
 
-def bench_strip(frames, qp, reduced_qp=None, batch_frames=1000, chunk=None):
-    dev, g = dv.load("strip"), pm.StripGeometry()
+def bench_strip(frames, qp, reduced_qp=None, batch_frames=1000, chunk=None, device="strip", box_samples=0):
+    dev, g = dv.load(device), pm.StripGeometry()
     extra = (Pad("t50mm", (0.050, g.width / 2, 0.0), (0.0, 0.0, -1.0), g.pad_radius),
              Pad("t100mm", (0.100, g.width / 2, 0.0), (0.0, 0.0, -1.0), g.pad_radius))
     model = fj.build_model(dv.device_mesh(dev), dev.material.law, pads=dev.pads + extra)
@@ -294,7 +307,7 @@ def bench_strip(frames, qp, reduced_qp=None, batch_frames=1000, chunk=None):
     if reduced_qp:
         rspec = dataclasses.replace(spec, qp=reduced_qp)
         row, rm = _reduced_row("strip", model, rspec, p, targets, np.zeros((frames, 0)), U_true, results,
-                               dv.reduced_training(dev))
+                               dv.reduced_training(dev), None, box_samples)
         rows.append(row)
         if batch_frames:
             markers = np.array([np.asarray(fj.effector_positions(model, U, "markers")) for U in U_true])
@@ -319,9 +332,14 @@ def main(argv=None):
                     help="frames of the batched reduced chain's row (the sequence resampled; 0: no batch row)")
     ap.add_argument("--chunk", type=int, default=None,
                     help="frames vmapped together in the batched chain (default fem_jax.batch.DEFAULT_CHUNK)")
+    ap.add_argument("--finger-device", default="finger",
+                    help="the finger scenario's device: shipped id (finger, finger_bellows) or a device file")
+    ap.add_argument("--box-samples", type=int, default=16,
+                    help="actuation samples of the reduced model's error over the estimator's box (0: none)")
     a = ap.parse_args(argv)
     for device in a.devices:
-        rows = SCENARIOS[device](a.frames, a.qp, None if a.no_reduced else a.reduced_qp, a.batch_frames, a.chunk)
+        rows = SCENARIOS[device](a.frames, a.qp, None if a.no_reduced else a.reduced_qp, a.batch_frames, a.chunk,
+                                 a.finger_device if device == "finger" else "strip", a.box_samples)
         for row in rows:
             print(json.dumps(row), flush=True)
 

@@ -1,18 +1,25 @@
-"""Benchmark of the forward solve and its implicit gradient on both devices.
+"""Benchmark of the forward solve and its implicit gradient on each device.
 
-    python -m experiments.bench_fem [--repeats 15] [--skip-reference] [--skip-jaxfem] [--skip-reduced]
+    python -m experiments.bench_fem [--repeats 15] [--devices strip finger finger_bellows]
+                                    [--skip-reference] [--max-reference-dofs 400000]
+                                    [--skip-jaxfem] [--skip-reduced]
 
-Prints one JSON object per device: dofs, element, forward_ms (median Newton solve to
-convergence from the undeformed state at the nominal load, after a warm-up compile),
-forward_grad_ms (forward plus the gradient of the tip position w.r.t. E, nu and the loads),
-newton_iters, rss_mb, discretization_err_pct (tip deflection against its Richardson
-extrapolation from the default mesh and two refinements, every cell size / 2 and / 3, the
-convergence order estimated from the three; the finest has >= 8x the DOFs and its own
-deviation is reported too), reduced_forward_ms (the same solve, from rest, on the reduced
-model of the deployment estimator -- fem_jax.reduced, trained as dv.reduced_training says --
-with its tip error against the full model) and, on the strip row, jaxfem_forward_ms (same
-mesh, Neo-Hookean material and load in jax-fem, run in its own environment made by
-experiments/jaxfem/setup_env.sh; null with a reason when that environment is absent).
+Prints one JSON object per device and writes them to results/bench_fem.json (atomically, keyed
+by device; experiments.joint_identification reads its finger's discretisation error there):
+dofs, element, forward_ms (median Newton solve to convergence from the undeformed state at the
+nominal load, after a warm-up compile), forward_grad_ms (forward plus the gradient of the tip
+position w.r.t. E, nu and the loads), newton_iters, rss_mb; the mesh's accuracy at the nominal
+load: the tip deflection on nested refinements of the default mesh (every grid cell split into
+2^3 and, while the estimated DOFs stay under --max-reference-dofs, 3^3 cells) --
+discretization_err_pct is the default mesh's distance to the finest of them (>= 7x the DOFs:
+the reference a body with sharp re-entrant inner corners allows, where convergence is of
+order ~1), and with three meshes the Richardson extrapolation, its order and
+err_vs_extrapolated_pct are reported beside it; reduced_forward_ms (the same solve, from rest,
+on the reduced model of the deployment estimator -- fem_jax.reduced, trained as
+dv.reduced_training says -- with its tip error against the full model) and, on the strip row,
+jaxfem_forward_ms (same mesh, Neo-Hookean material and load in jax-fem, run in its own
+environment made by experiments/jaxfem/setup_env.sh; null with a reason when that
+environment is absent).
 """
 from __future__ import annotations
 
@@ -33,17 +40,14 @@ import numpy as np  # noqa: E402
 
 import fem_jax as fj  # noqa: E402
 from fem_jax import devices as dv  # noqa: E402
+from fem_jax.files import write_json  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 
 
-def _refined(device: str, k: float):
-    """The device's model on its default mesh with every cell size (largest and, where graded,
-    smallest) / k."""
-    dev = dv.load(device)
-    m = dev.mesh
-    min_cell = None if m["min_cell"] is None else m["min_cell"] / k
-    return dv.device_model(dev, max_cell=tuple(c / k for c in m["max_cell"]), min_cell=min_cell)
+def _refined(device: str, k: int):
+    """The device's model on its default mesh with every grid cell split into k^3 (nested)."""
+    return dv.device_model(dv.load(device), refine=k)
 
 
 def _tip_displacement(model, U):
@@ -123,8 +127,35 @@ def _reduced_forward(device: str, model, params, u_full, repeats: int) -> dict:
                 reduced_tip_err_pct=round(100 * float(jnp.linalg.norm(tip_red - tip_full) / jnp.linalg.norm(tip_full)), 4))
 
 
-def bench(device: str, repeats: int, reference: bool, jaxfem: bool, reduced: bool) -> dict:
-    model = _refined(device, 1.0)
+def _accuracy(device: str, model, params, max_dofs: int) -> dict:
+    """The nominal tip deflection on the default mesh and its nested refinements (k = 2 and,
+    when model's DOFs x 27 stay under max_dofs, 3): the default mesh's distance to the finest,
+    and the Richardson extrapolation when three meshes converged monotonically."""
+    deflections, dofs = [], []
+    for k in (1, 2, 3):
+        if k == 3 and 27 * int(model.static.n_free) > max_dofs:
+            break
+        m = model if k == 1 else _refined(device, k)
+        d, r = _tip_deflection(m, params if k == 1 else dv.nominal_params(m, dv.load(device)))
+        print(f"  {device}: cells split {k}^3: {m.static.n_free} DOFs, tip {1e3 * d:.4f} mm, "
+              f"converged {bool(r.converged)}", file=sys.stderr, flush=True)
+        deflections.append(d if bool(r.converged) else np.nan)
+        dofs.append(int(m.static.n_free))
+    d0, finest = deflections[0], deflections[-1]
+    out = dict(reference_dofs=dofs[-1], tip_deflection_mm=round(1e3 * d0, 4),
+               refined_dofs=dofs[1:], refined_tip_deflection_mm=[round(1e3 * d, 4) for d in deflections[1:]],
+               discretization_err_pct=round(100 * (d0 - finest) / finest, 3),
+               discretization_reference=f"the finest nested refinement ({dofs[-1]} DOFs, {dofs[-1] / dofs[0]:.1f}x)")
+    extrapolated, order = richardson(deflections) if len(deflections) == 3 else (None, None)
+    out.update(convergence_order=None if order is None else round(order, 2),
+               extrapolated_tip_deflection_mm=None if extrapolated is None else round(1e3 * extrapolated, 4),
+               err_vs_extrapolated_pct=None if extrapolated is None else round(100 * (d0 - extrapolated) / extrapolated, 3))
+    return out
+
+
+def bench(device: str, repeats: int, reference: bool, jaxfem: bool, reduced: bool,
+          max_reference_dofs: int = 400_000) -> dict:
+    model = dv.device_model(dv.load(device))
     params = dv.nominal_params(model, dv.load(device))
     solve = lambda p: fj.equilibrium(model, p)
     res = solve(params)  # warm-up compile
@@ -142,22 +173,7 @@ def bench(device: str, repeats: int, reference: bool, jaxfem: bool, reduced: boo
                newton_iters=int(res.iterations), converged=bool(res.converged),
                rss_mb=round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1))
     if reference:
-        deflections, dofs = [], []
-        for k in (1.0, 2.0, 3.0):
-            m = model if k == 1.0 else _refined(device, k)
-            d, r = _tip_deflection(m, dv.nominal_params(m, dv.load(device)))
-            print(f"  {device}: mesh cells / {k:g}: {m.static.n_free} DOFs, tip {1e3 * d:.4f} mm, "
-                  f"converged {bool(r.converged)}", file=sys.stderr, flush=True)
-            deflections.append(d if bool(r.converged) else np.nan)
-            dofs.append(int(m.static.n_free))
-        extrapolated, order = richardson(deflections)
-        d0 = deflections[0]
-        row.update(reference_dofs=dofs[-1], tip_deflection_mm=round(1e3 * d0, 4),
-                   refined_tip_deflection_mm=[round(1e3 * d, 4) for d in deflections[1:]],
-                   err_vs_finest_pct=round(100 * abs(d0 - deflections[-1]) / deflections[-1], 3),
-                   convergence_order=None if order is None else round(order, 2),
-                   extrapolated_tip_deflection_mm=None if extrapolated is None else round(1e3 * extrapolated, 4),
-                   discretization_err_pct=None if extrapolated is None else round(100 * abs(d0 - extrapolated) / extrapolated, 3))
+        row.update(_accuracy(device, model, params=params, max_dofs=max_reference_dofs))
     if reduced:
         row.update(_reduced_forward(device, model, params, res.u, repeats))
     # experiments/jaxfem solves a clamped box under an end-face traction: the strip's case
@@ -173,14 +189,22 @@ def bench(device: str, repeats: int, reference: bool, jaxfem: bool, reduced: boo
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=15)  # this machine varies: a median of 15
-    ap.add_argument("--devices", nargs="+", default=["strip", "finger"], help="shipped ids or device files (.toml)")
+    ap.add_argument("--devices", nargs="+", default=["strip", "finger", "finger_bellows"],
+                    help="shipped ids or device files (.toml)")
     ap.add_argument("--skip-reference", action="store_true")
+    ap.add_argument("--max-reference-dofs", type=int, default=400_000,
+                    help="the 3^3 refinement is solved only below this many DOFs (memory: ~20 kB a DOF)")
     ap.add_argument("--skip-jaxfem", action="store_true")
     ap.add_argument("--skip-reduced", action="store_true", help="skip training the reduced model")
+    ap.add_argument("--out", type=Path, default=ROOT / "results" / "bench_fem.json")
     a = ap.parse_args(argv)
+    rows = json.loads(a.out.read_text()) if a.out.exists() else {}
     for device in a.devices:
-        print(json.dumps(bench(device, a.repeats, not a.skip_reference, not a.skip_jaxfem, not a.skip_reduced)),
-              flush=True)
+        row = bench(device, a.repeats, not a.skip_reference, not a.skip_jaxfem, not a.skip_reduced,
+                    a.max_reference_dofs)
+        print(json.dumps(row), flush=True)
+        rows[dv.load(device).id] = row
+        write_json(a.out, rows)
 
 
 if __name__ == "__main__":

@@ -108,6 +108,19 @@ JOINT_OPTIONS = {"strip": dict(steps=10, n_select=24),
                  "finger": dict(steps=10, n_chain=16, n_select=16, lr_model=0.02)}
 
 
+def bench_fem_discretization(device_id: str, dofs: int,
+                             path: Path = Path(__file__).resolve().parent.parent / "results" / "bench_fem.json"):
+    """experiments.bench_fem's measured discretisation error of the device's mesh [%] (tip
+    deflection at the nominal load against its finest nested refinement), or a string saying
+    why there is none: bench_fem not run, or run on another mesh than the estimator's."""
+    row = json.loads(path.read_text()).get(device_id) if path.exists() else None
+    if not row or row.get("discretization_err_pct") is None:
+        return f"not measured: run `python -m experiments.bench_fem --devices {device_id}` (writes {path})"
+    if row["dofs"] != dofs:
+        return f"not measured on this mesh: {path} holds {row['dofs']} DOFs, the estimator has {dofs}"
+    return row["discretization_err_pct"]
+
+
 def run_rig(rig, data_dir, out_dir, stride, steps, key, reduced=False, reduced_chain=False):
     from calibration import chain as ch
     from calibration import identify as idf
@@ -120,7 +133,7 @@ def run_rig(rig, data_dir, out_dir, stride, steps, key, reduced=False, reduced_c
     if checkpoint_path(out_dir, rig).exists():  # one of other data or options fails now, not after the staged fit
         idf.check_checkpoint(checkpoint_path(out_dir, rig), data, opts, key)
     reg, mp, info = idf.staged_calibration(est, data, key, stride)
-    res = {**info, "joint_chain": opts.chain,
+    res = {**info, "device": data.device.id, "dofs": int(est.model.static.n_free), "joint_chain": opts.chain,
            "joint_chain_frames": int(len(idf.chain_frames(data, opts.n_chain_reduced if opts.chain == "reduced"
                                                            else opts.n_chain)))}
     staged = {"E": float(np.exp(mp.log_E)), "scale": float(np.exp(mp.log_scale)),
@@ -221,9 +234,8 @@ def main(argv=None):
         s = rig_results["finger"][label]["score"]
         idx = np.searchsorted(f_test.t, s["t"])
         s["tip_err_mm"] = (1e3 * np.linalg.norm(np.array(s["markers_est"])[:, -1] - f_test.markers[idx, -1], axis=-1)).tolist()
-    # the estimator mesh's discretisation error: bench_fem's figure (README), 4,887-DOF finger
-    # against a Richardson extrapolation of three uniformly refined meshes
-    disc_err = 16.9
+    fit = rig_results["finger"]["fit"]
+    disc_err = bench_fem_discretization(fit["device"], fit["dofs"])
     summary = {}
     for label in ("staged", "joint"):
         ss, fs = rig_results["strip"][label]["score"], rig_results["finger"][label]["score"]

@@ -43,7 +43,8 @@ from . import estimator as est
 from . import inverse as inv
 from . import solver as fsolver
 from .materials import energy_density, first_piola, material_tangent
-from .model import Model, Params, bar_energy, chamber_volume, dof_indices, embedded_positions, full_displacement
+from .model import (Model, Params, bar_energy, chamber_volume, dof_indices, effector_positions, embedded_positions,
+                    full_displacement)
 
 
 @dataclass(frozen=True, eq=False)
@@ -455,3 +456,45 @@ def estimate_reduced_jit(rm: ReducedModel, spec: est.InverseSpec, params: Params
                                             lam0, (), rest, equilibrate, response)
     markers = embedded_positions(model, "markers", effector_displacements(rm, q, "markers"))
     return est.EstimateResult(lam, rm.V @ q, markers, e, k, status)
+
+
+# ---------------------------------------------------------------- its error, measured
+
+
+def error_over_box(rm: ReducedModel, spec: est.InverseSpec, params: Params, n: int = 16, seed: int = 7,
+                   fraction: float = 1.0, progress: bool = False) -> dict:
+    """The reduced estimator's distance to the full model over the estimator's box: at n
+    actuation values uniform in spec's box scaled by `fraction` (seed 7, not the training's 0
+    nor the predictors' 1 and on), the full model's equilibrium and readout are the truth; the
+    reduced model estimates the frame from that readout and the known actuators' values.
+
+    Returns markers_max_pct_of_length (largest marker distance over samples and markers, % of
+    the body's length along x), unknown_max_abs (per unknown actuator: largest |estimate -
+    true| [Pa or N]), the per-sample figures, and how many full or reduced solves failed (a
+    failed sample is counted, never dropped silently)."""
+    from tqdm import tqdm
+    model = rm.full
+    known = np.array(spec.known)
+    length = float(np.ptp(np.asarray(model.nodes)[:, 0]))
+    marker_pct, unknown_err, failed = [], [], []
+    for lam in tqdm(sample_actuation(spec, n, fraction, seed), desc="reduced model: error over the box",
+                    unit="sample", disable=not progress, file=sys.stderr):
+        full = fsolver.equilibrium(model, est.with_actuation(model, spec, params, jnp.asarray(lam)))
+        if not bool(full.converged):
+            failed.append(dict(actuation=lam.tolist(), failed="full"))
+            continue
+        U = full_displacement(model, full.u)
+        res = inv.estimate(rm, spec, params, inv.readout(model, spec, U), lam[known])
+        if int(res.status) != inv.CONVERGED:
+            failed.append(dict(actuation=lam.tolist(), failed=inv.STATUS_NAMES[int(res.status)]))
+            continue
+        d = np.linalg.norm(np.asarray(res.markers) - np.asarray(effector_positions(model, U, "markers")), axis=1)
+        marker_pct.append(100 * float(d.max()) / length)
+        unknown_err.append(np.abs(np.asarray(res.lam) - lam)[~known])
+    unknown_err = np.array(unknown_err).reshape(-1, int((~known).sum()))
+    names = [a for a, k in zip(spec.actuators, spec.known) if not k]
+    return dict(samples=n, seed=seed, fraction=fraction, failed=failed,
+                markers_max_pct_of_length=max(marker_pct, default=float("nan")),
+                unknown_max_abs={a: float(unknown_err[:, i].max()) if len(unknown_err) else float("nan")
+                                 for i, a in enumerate(names)},
+                per_sample=dict(markers_pct_of_length=marker_pct, unknown_abs=unknown_err.tolist()))
