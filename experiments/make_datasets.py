@@ -3,6 +3,7 @@
     python -m experiments.make_datasets --config experiments/lab/configs/finger_realistic.json --out /tmp/finger
     python -m experiments.make_datasets --config CFG --sweep gravity.tilt_deg=0,2,4 --out /tmp/tilt
     python -m experiments.make_datasets --bundle --out datasets     # what datasets/ holds
+    python -m experiments.make_datasets --bundle --rig finger --finger-body finger_bellows --out /tmp/b
 
 Every run is reproducible by the configuration's seed and never overwrites a dataset (an
 existing target is an error). The bundle records, per rig, the no-effect condition, the default
@@ -20,17 +21,19 @@ from pathlib import Path
 import jax
 
 
-def _bundle_plan(seed: int):
+def _bundle_plan(seed: int, bodies: dict | None = None):
+    """[(dataset name, config)] of the bundle; bodies {rig: body} (default: each rig's first)."""
     from experiments.lab import config as lc
 
     plan = []
     for rig in ("strip", "finger"):
-        plan.append((f"{rig}_none", lc.make_config(rig, (), seed)))
-        plan.append((f"{rig}_clip", lc.make_config(rig, (), seed)))  # rendered frames for the tracker
-        plan.append((f"{rig}_realistic", lc.realistic_config(rig, seed)))
+        body = (bodies or {}).get(rig, "")
+        plan.append((f"{rig}_none", lc.make_config(rig, (), seed, body=body)))
+        plan.append((f"{rig}_clip", lc.make_config(rig, (), seed, body=body)))  # rendered frames for the tracker
+        plan.append((f"{rig}_realistic", lc.realistic_config(rig, seed, body)))
         # instrument-only effects first: they reuse the no-effect solves
         effects = sorted(lc.APPLIES[rig], key=lambda e: e in lc.MECHANICAL)
-        plan += [(f"{rig}_{e}", lc.make_config(rig, (e,), seed)) for e in effects]
+        plan += [(f"{rig}_{e}", lc.make_config(rig, (e,), seed, body=body)) for e in effects]
     return plan
 
 
@@ -65,6 +68,8 @@ def main(argv=None) -> int:
     ap.add_argument("--bundle", action="store_true", help="record the bundled set of datasets into --out")
     ap.add_argument("--only", nargs="*", help="with --bundle: record only these names")
     ap.add_argument("--rig", choices=("strip", "finger"), help="with --bundle: only this rig's datasets")
+    ap.add_argument("--finger-body", default="", help="with --bundle: the finger rig's body (experiments.lab.twin.BODIES; "
+                    "default its first)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--list", action="store_true", help="print a markdown table of the datasets in --out")
     args = ap.parse_args(argv)
@@ -79,7 +84,7 @@ def main(argv=None) -> int:
     if args.bundle:
         args.out.mkdir(parents=True, exist_ok=True)
         done = {}
-        for name, cfg in _bundle_plan(args.seed):
+        for name, cfg in _bundle_plan(args.seed, {"finger": args.finger_body}):
             if (args.only and name not in args.only) or (args.rig and cfg.rig != args.rig):
                 continue
             target = args.out / name
@@ -104,7 +109,7 @@ def main(argv=None) -> int:
         for v in values:
             over = {e: dict(p) for e, p in cfg.effects.items()}
             over.setdefault(effect, dict(lc.REALISTIC.get(effect, {})))[param] = v
-            c = lc.make_config(cfg.rig, tuple(over), cfg.seed, cfg.sessions, cfg.keyframe_hz, over)
+            c = lc.make_config(cfg.rig, tuple(over), cfg.seed, cfg.sessions, cfg.keyframe_hz, over, cfg.body)
             target = args.out / f"{effect}_{param}_{v:g}"
             recorder.record(c, target)
             print(json.dumps({"dataset": str(target), effect + "." + param: v}), flush=True)

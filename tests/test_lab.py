@@ -264,3 +264,39 @@ def test_the_twin_is_not_the_estimator(rig):
 
     out = fidelity.twin_vs_estimator(rig)
     assert out["tip_gap_pct_of_length_truth_E"] >= 1.0, out
+
+
+# ------------------------------------------------------------------ the bellows finger on the finger rig
+
+
+def test_bellows_protocols_push_the_papers_range():
+    """On the bellows body the arm pushes 2.5-5 N at all four points (no base-moment cap: the box
+    finger's would allow 1.5 N at 80 mm), hand pushes reach the same range, and the pressures
+    are the paper's times the bellows' own scale."""
+    from experiments.lab import protocols as pr
+
+    cfg = lc.make_config("finger", (), seed=0, body="finger_bellows")
+    scale = pr.FINGER_BODIES["finger_bellows"][0].pressure_scale
+    loads = {s: recorder.session_loads(cfg, s, i) for i, s in enumerate(cfg.sessions)}
+    assert np.isclose(loads["sweep"].pressure.max(), 2.0e3 * scale, rtol=1e-3)
+    for s in ("val", "test"):
+        h = loads[s]
+        assert sorted(h.x) == sorted(pr.finger_arm_points("finger_bellows"))
+        assert np.all(h.force.max(0) >= 2.5) and np.all(h.force.max(0) <= 5.0)
+        assert np.allclose(h.pressure, (1.5e3 if s == "val" else 1.2e3) * scale)
+    far = loads["val"].force.max(0)[np.argmax(loads["val"].x)]
+    assert far > 0.12 / 0.080  # beyond the box finger's cap at 80 mm
+    assert loads["train"].force.max() > 4.0
+    box = lc.make_config("finger", (), seed=0)
+    assert box.body == "finger"  # the rig's default body until its bundle is re-recorded
+    h = recorder.session_loads(box, "val", 2)
+    assert np.all(h.force.max(0) <= np.minimum(5.0, 0.12 / h.x) + 1e-12)
+
+
+def test_model_form_differences_name_what_the_twin_does_differently():
+    twin = recorder.get_twin(recorder.twin_truth(lc.make_config("strip", ())))
+    diffs = {d["what"]: d for d in tw.model_form_differences(twin)}
+    assert {"mesh", "material law", "contact", "sensor", "gravity"} <= set(diffs)
+    assert "constraint layer" not in diffs  # the strip has none
+    assert str(twin.model.static.n_free) in diffs["mesh"]["twin"]
+    assert all(d["estimator"] != d["twin"] and d["why"] for d in diffs.values())

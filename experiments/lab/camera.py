@@ -36,8 +36,8 @@ BOARD_SQUARE_M = 0.010  # square side [m]: 10 x 7 squares = 100 x 70 mm, plus a 
 # Body outline per rig for render_markers(body_band_m=...): offsets [m] of the side face's lower
 # and upper edge from the marker line, along the in-plane normal (+z when straight). The strip's
 # markers sit at mid-thickness of its 2 mm side; the finger's at 1.5 mm above its bottom face,
-# the side face 24 mm tall (fem_jax/devices.py).
-BODY_BAND_M = {"strip": (-1.0e-3, 1.0e-3), "finger": (-1.5e-3, 22.5e-3)}
+# the side face 24 mm tall (fem_jax/devices.py), the bellows' 30 mm (its chambers' tops drawn as one band).
+BODY_BAND_M = {"strip": (-1.0e-3, 1.0e-3), "finger": (-1.5e-3, 22.5e-3), "finger_bellows": (-1.5e-3, 28.5e-3)}
 
 _ALBEDO_MARKER, _ALBEDO_BODY = 0.95, 0.22
 _ALBEDO_BLACK, _ALBEDO_WHITE = 0.06, 0.85

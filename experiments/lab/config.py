@@ -2,11 +2,12 @@
 
 A configuration is a small JSON file:
 
-    {"rig": "finger", "seed": 7, "keyframe_hz": 2.0,
+    {"rig": "finger", "body": "finger_bellows", "seed": 7, "keyframe_hz": 2.0,
      "sessions": {"sweep": 16, "train": 40, "val": 32, "test": 32},
      "effects": {"sensor_hysteresis": {"width": 0.04}, "gravity": {"tilt_deg": 3.0}}}
 
-Effects not named are off; a named effect takes its realistic magnitudes for parameters it does
+The rig is the bench (its protocols, camera, instruments and effects); the body is the device
+on it, by its shipped device id (default: the rig's first body, twin.BODIES). Effects not named are off; a named effect takes its realistic magnitudes for parameters it does
 not give. Instrument noise (ADC, pixel, force and pressure noise) is part of every condition,
 the no-effect one included: it is not an unmodelled effect but the floor of the measurement.
 
@@ -17,10 +18,11 @@ instruments.py).
 from __future__ import annotations
 
 import json
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 from . import instruments as ins
+from . import twin as tw
 
 # effect -> parameters and their realistic values; comments: source or reasoning
 REALISTIC = {
@@ -90,13 +92,15 @@ class ConfigError(ValueError):
 class LabConfig:
     """rig; seed (protocols, instruments and effects draw from it); keyframe_hz: rate of the FEM
     solves [Hz] (outputs are interpolated between them); sessions {name: duration [s]};
-    effects {name: {param: value}} (on = present)."""
+    effects {name: {param: value}} (on = present); body: the device on the rig, a shipped
+    device id among twin.BODIES[rig] ("" = the rig's first)."""
 
     rig: str
     seed: int = 0
     keyframe_hz: float = 2.5
     sessions: dict = field(default_factory=dict)
     effects: dict = field(default_factory=dict)
+    body: str = ""
 
     def on(self, effect: str) -> bool:
         return effect in self.effects
@@ -109,13 +113,13 @@ class LabConfig:
 
 
 def make_config(rig: str, effects=(), seed: int = 0, sessions=None, keyframe_hz: float | None = None,
-                overrides=None) -> LabConfig:
+                overrides=None, body: str = "") -> LabConfig:
     """A validated config with the named effects at realistic magnitude (overrides: {effect:
     {param: value}} replaces some)."""
     overrides = overrides or {}
     eff = {e: {**REALISTIC.get(e, {}), **overrides.get(e, {})} for e in effects}
     hz = KEYFRAME_HZ.get(rig, 2.5) if keyframe_hz is None else keyframe_hz
-    return validate(LabConfig(rig, int(seed), float(hz), dict(sessions or SESSIONS.get(rig, {})), eff))
+    return validate(LabConfig(rig, int(seed), float(hz), dict(sessions or SESSIONS.get(rig, {})), eff, body))
 
 
 def _number(value, where: str) -> float:
@@ -144,6 +148,10 @@ def _check_param(effect: str, name: str, value, source: str) -> None:
 def validate(cfg: LabConfig, source: str = "config") -> LabConfig:
     if cfg.rig not in APPLIES:
         raise ConfigError(f"{source}: rig {cfg.rig!r} unknown; the lab has {tuple(APPLIES)}")
+    if not cfg.body:
+        cfg = replace(cfg, body=tw.BODIES[cfg.rig][0])
+    if cfg.body not in tw.BODIES[cfg.rig]:
+        raise ConfigError(f"{source}: body {cfg.body!r} is not a body of the {cfg.rig} rig; it has {tw.BODIES[cfg.rig]}")
     for e, params in cfg.effects.items():
         if e not in REALISTIC:
             raise ConfigError(f"{source}: unknown effect {e!r}; known: {EFFECTS}")
@@ -174,7 +182,7 @@ def load_config(path) -> LabConfig:
         raw = json.loads(path.read_text())
     except (OSError, json.JSONDecodeError) as exc:
         raise ConfigError(f"{path}: cannot read a JSON config ({exc})") from exc
-    unknown = set(raw) - {"rig", "seed", "keyframe_hz", "sessions", "effects"}
+    unknown = set(raw) - {"rig", "body", "seed", "keyframe_hz", "sessions", "effects"}
     if unknown:
         raise ConfigError(f"{path}: unknown fields {sorted(unknown)}")
     if "rig" not in raw:
@@ -191,10 +199,10 @@ def load_config(path) -> LabConfig:
         raise ConfigError(f"{path}: seed must be an integer, got {seed!r}")
     cfg = LabConfig(raw["rig"], seed, _number(raw.get("keyframe_hz", KEYFRAME_HZ.get(raw["rig"], 2.5)), f"{path}: keyframe_hz"),
                     dict(raw.get("sessions") or SESSIONS.get(raw["rig"], {})),
-                    {e: {**REALISTIC[e], **p} for e, p in overrides.items()})
+                    {e: {**REALISTIC[e], **p} for e, p in overrides.items()}, str(raw.get("body", "")))
     return validate(cfg, str(path))
 
 
-def realistic_config(rig: str, seed: int = 0) -> LabConfig:
+def realistic_config(rig: str, seed: int = 0, body: str = "") -> LabConfig:
     """The default realistic condition: every effect that applies, at realistic magnitude."""
-    return make_config(rig, APPLIES[rig], seed)
+    return make_config(rig, APPLIES[rig], seed, body=body)

@@ -8,18 +8,20 @@ is a `LoadHistory` on a uniform fine grid; loads are point loads at positions x 
 - strip, all sessions: hand-like pushes, 1-3 at a time, at random points (never within 3 mm of
   the estimator's six actuator points), from either side, peaks sized by a linear beam estimate
   to tip deflections of 5-30 % of the length; forces are not recorded.
-- finger "sweep": pressure 0 -> 2 kPa x FINGER_PRESSURE_SCALE -> 0 by raised cosines, no contact.
+- finger "sweep": pressure 0 -> 2 kPa x the body's pressure scale -> 0 by raised cosines, no contact.
 - finger "train": slowly varying pressure (0.8-1.8 kPa x scale) with hand pushes at random
   points; neither points nor forces recorded.
 - finger "val" / "test": pressure held at 1.5 / 1.2 kPa (x scale); the arm at each known point
   in turn: approach (1 s), normal force ramped up to a peak (3 s) and down (3 s), retract (1 s).
-- finger force peaks: 50-100 % of min(5 N, FINGER_MAX_MOMENT / x). A push on the layer side
-  opens the finger and compresses its 1.2 mm roof, a plate 17.6 mm wide that wrinkles at ~2 %
-  strain (plate buckling, k pi^2 E (t/b)^2 / 12(1 - nu^2) ~ 25 kPa); pressure pre-tensions it.
-  The twin's finer mesh resolves that bifurcation and its Newton cannot pass it (e.g. 0.5 N at
-  73 mm unpressurised), so the protocols keep the base moment below 0.12 N m and the finger
-  pressurised while pushed -- where the twin's solutions were checked to converge. Points and times are recorded (the contacts list); with the contact-location
-  effect the arm really pushes `offset` [m] beside its nominal point.
+- finger force peaks: 50-100 % of 5 N (the paper's 0-5 N at every point) on the bellows finger,
+  hand and arm alike. On the box finger (FINGER_BODIES: its base-moment cap) 50-100 % of
+  min(5 N, 0.12 N m / x): a push on the layer side opens it and compresses its 1.2 mm roof, a
+  plate 17.6 mm wide that wrinkles at ~2 % strain (plate buckling, k pi^2 E (t/b)^2 / 12(1 -
+  nu^2) ~ 25 kPa); the twin's finer mesh resolves that bifurcation and its Newton cannot pass it
+  (e.g. 0.5 N at 73 mm unpressurised), so its protocols keep the base moment below 0.12 N m.
+  The bellows' pushes converge over 0-7 N at all four points, at 0 and full pressure, with every
+  gap open (meshes/README.md). Points and times are recorded (the contacts list); with the
+  contact-location effect the arm really pushes `offset` [m] beside its nominal point.
 """
 from __future__ import annotations
 
@@ -31,15 +33,21 @@ from fem_jax import parametric as pm
 
 FINE_HZ = 200.0  # [Hz] the grid on which loads and instruments are computed
 STRIP_ESTIMATOR_POINTS = pm.strip_pad_positions()  # [m] the paper's six force points
-FINGER_ARM_POINTS = np.array(pm.FingerGeometry().pad_positions)  # [m] the arm's known points
 ARM_PHASES = (1.0, 3.0, 3.0, 1.0)  # [s] approach, ramp up, ramp down, retract
-FINGER_MAX_MOMENT = 0.12  # [N m] largest base moment of a push (see the module docstring)
 FINGER_MAX_FORCE = 5.0  # [N] the arm's range (DESIGN.md: 0-5 N)
+# each finger body (twin.BODIES["finger"]): its design (arm points, pressure scale) and the
+# largest base moment of a push [N m] (inf: none; see the module docstring)
+FINGER_BODIES = {"finger": (pm.FingerGeometry(), 0.12), "finger_bellows": (pm.BellowsFingerGeometry(), np.inf)}
 
 
-def finger_peak(x, rng):
-    """A push's peak force [N] at x [m]: 50-100 % of min(5 N, FINGER_MAX_MOMENT / x)."""
-    return rng.uniform(0.5, 1.0) * min(FINGER_MAX_FORCE, FINGER_MAX_MOMENT / x)
+def finger_arm_points(body: str) -> np.ndarray:
+    """(4,) [m] the arm's known contact points on the finger body."""
+    return np.array(FINGER_BODIES[body][0].pad_positions)
+
+
+def finger_peak(x, rng, body: str):
+    """A push's peak force [N] at x [m]: 50-100 % of min(5 N, the body's moment cap / x)."""
+    return rng.uniform(0.5, 1.0) * min(FINGER_MAX_FORCE, FINGER_BODIES[body][1] / x)
 
 
 @dataclass
@@ -103,8 +111,10 @@ def strip_session(duration: float, rng: np.random.Generator, E: float) -> LoadHi
     return LoadHistory(t, np.zeros_like(t), x, f)
 
 
-def finger_session(session: str, duration: float, rng: np.random.Generator, contact_sigma: float = 0.0) -> LoadHistory:
-    scale = pm.FINGER_PRESSURE_SCALE
+def finger_session(session: str, duration: float, rng: np.random.Generator, body: str = "finger") -> LoadHistory:
+    """The finger body's (FINGER_BODIES) loads of one session (see the module docstring)."""
+    scale = FINGER_BODIES[body][0].pressure_scale
+    arm_points = finger_arm_points(body)
     t = _grid(duration)
     if session == "sweep":
         period = duration / 2
@@ -116,12 +126,12 @@ def finger_session(session: str, duration: float, rng: np.random.Generator, cont
         i = np.clip((t // 10.0).astype(int), 0, len(knots) - 2)
         w = _ramp(t, knots[i], 10.0)
         p = levels[i] * (1 - w) + levels[i + 1] * w
-        x, f = _pushes(t, rng, (0.015, 0.080), None, lambda x: finger_peak(x, rng))
+        x, f = _pushes(t, rng, (0.015, 0.080), None, lambda x: finger_peak(x, rng, body))
         return LoadHistory(t, p, x, f)
     if session in ("val", "test"):
         p_hold = (1.5e3 if session == "val" else 1.2e3) * scale
         p = np.full_like(t, p_hold)
-        order = rng.permutation(len(FINGER_ARM_POINTS))
+        order = rng.permutation(len(arm_points))
         a, up, down, r = ARM_PHASES
         per = a + up + down + r
         n_contacts = int(duration // per)
@@ -130,12 +140,11 @@ def finger_session(session: str, duration: float, rng: np.random.Generator, cont
         xs, cols, contacts = [], [], []
         arm = np.zeros_like(t)
         for k in range(n_contacts):
-            x_nom = FINGER_ARM_POINTS[order[k % len(order)]]
+            x_nom = arm_points[order[k % len(order)]]
             t0 = k * per
-            peak = finger_peak(x_nom, rng)
+            peak = finger_peak(x_nom, rng, body)
             f = peak * (_ramp(t, t0 + a, up) - _ramp(t, t0 + a + up, down))
-            offset = rng.normal(0.0, contact_sigma) if contact_sigma > 0 else 0.0
-            xs.append(x_nom + offset)
+            xs.append(x_nom)
             cols.append(f)
             arm += f
             contacts.append({"t_start": t0 + a, "t_end": t0 + a + up + down, "pad_x_m": float(x_nom)})

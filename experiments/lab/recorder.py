@@ -43,7 +43,7 @@ _SOLVES: dict = {}
 
 
 def twin_truth(cfg: LabConfig) -> tw.TwinTruth:
-    base = tw.TwinTruth(cfg.rig, **tw.TRUTH_DEFAULTS[cfg.rig])
+    base = tw.TwinTruth(cfg.rig, **tw.TRUTH_DEFAULTS[cfg.rig], body=cfg.body)
     kw = {}
     if cfg.on("material_stiffening"):
         kw.update(c2=cfg.param("material_stiffening", "c2"), c3=cfg.param("material_stiffening", "c3"))
@@ -61,7 +61,7 @@ def twin_truth(cfg: LabConfig) -> tw.TwinTruth:
 def get_twin(truth: tw.TwinTruth) -> tw.Twin:
     """Twins that share a body (mesh, law) share one build (clamp, gravity and Prony terms do
     not change the model arrays)."""
-    key = (truth.rig, truth.c2, truth.c3, truth.wall_scale)
+    key = (truth.body, truth.c2, truth.c3, truth.wall_scale)
     if key not in _TWINS:
         _TWINS[key] = tw.build_twin(replace(truth, gravity_tilt_deg=0.0, clamp_k=float("inf"), prony=()))
     return replace(_TWINS[key], truth=truth)
@@ -76,18 +76,18 @@ def _rng(cfg: LabConfig, *stream):
 
 # each rig's protocol: (session, duration [s], rng) -> LoadHistory (protocols.py)
 SESSION_PROTOCOLS = {
-    "strip": lambda session, duration, rng: pr.strip_session(duration, rng, tw.TRUTH_DEFAULTS["strip"]["E"]),
+    "strip": lambda session, duration, rng, body: pr.strip_session(duration, rng, tw.TRUTH_DEFAULTS["strip"]["E"]),
     "finger": pr.finger_session,
 }
 
 
 def session_loads(cfg: LabConfig, session: str, index: int) -> pr.LoadHistory:
     rng = _rng(cfg, "protocol", index)
-    h = SESSION_PROTOCOLS[cfg.rig](session, cfg.sessions[session], rng)
+    h = SESSION_PROTOCOLS[cfg.rig](session, cfg.sessions[session], rng, cfg.body)
     if cfg.on("contact_location") and h.arm_force is not None:  # only the arm has a nominal point
         h.x = h.x + _rng(cfg, "contact", index).normal(0.0, cfg.param("contact_location", "sigma_m"), len(h.x))
         # the arm cannot push beyond the body: at most to the twin's last contact point
-        tip = float(dv.load(cfg.rig).point_sets["tip"][0, 0])  # [m] the body's length
+        tip = float(dv.load(cfg.body).point_sets["tip"][0, 0])  # [m] the body's length
         h.x = np.clip(h.x, tw.PAD_X0, tip - tw.PAD_END[cfg.rig](twin_truth(cfg)))
     return h
 
@@ -110,7 +110,7 @@ def _twin_loads(twin: tw.Twin, loads: pr.LoadHistory, times: np.ndarray):
 def solve_session(twin: tw.Twin, loads: pr.LoadHistory, hz: float, progress=None) -> dict:
     """Keyframe solves of one session (cached): t_k (n_k,), U, base_moment, iterations."""
     truth = twin.truth
-    key = (truth.rig, truth.c2, truth.c3, truth.wall_scale, truth.gravity_tilt_deg, truth.prony, hz,
+    key = (truth.body, truth.c2, truth.c3, truth.wall_scale, truth.gravity_tilt_deg, truth.prony, hz,
            loads.t[-1], loads.x.tobytes(), loads.force.tobytes(), loads.pressure.tobytes())
     if key in _SOLVES:
         if progress is not None:
@@ -187,7 +187,7 @@ def record_session(cfg: LabConfig, twin: tw.Twin, session: str, index: int, cam,
     board = {"vcc_v": I["adc"].vcc, "r_ref_ohm": I["adc"].r_ref, "adc_bits": I["adc"].bits,
              "rate_hz": I["adc"].rate_hz, "divider": "sensor_low"}
     meta_streams = {"sensor": ds.stream_meta("sensor", I["adc"].rate_hz), "camera": ds.stream_meta("camera", CAMERA_HZ)}
-    chamber = dv.load(cfg.rig).has_pressure  # a pressure sensor on a device with a chamber
+    chamber = dv.load(cfg.body).has_pressure  # a pressure sensor on a device with a chamber
     if chamber:
         ps = I["pressure"]
         t_p, p = ps.record(t, loads.pressure, _rng(cfg, "pressure", index), clocks["pressure"])
@@ -198,7 +198,7 @@ def record_session(cfg: LabConfig, twin: tw.Twin, session: str, index: int, cam,
             streams["force"] = {"t": t_f, "force_n": f}
             meta_streams["force"] = ds.stream_meta("force", I["force"].rate_hz)
     protocol = "sweep" if session == "sweep" else ("arm" if loads.arm_force is not None else "hand")
-    meta = {"device": cfg.rig, "session": session, "protocol": protocol, "duration_s": float(t[-1]),
+    meta = {"device": cfg.body, "session": session, "protocol": protocol, "duration_s": float(t[-1]),
             "streams": meta_streams, "board": board, "contacts": loads.contacts,
             "pressure_nominal_pa": float(loads.pressure[0]) if chamber and protocol == "arm" else None}
     truth = {"keyframes": int(len(sol["t"])), "newton_iterations_median": float(np.median(sol["iterations"])),
@@ -243,11 +243,12 @@ def record(cfg: LabConfig, out: Path, name: str = "", progress: bool = True) -> 
                  for k, v in asdict(truth_mech).items()}
     truth = {"config": cfg.to_dict(), "twin": twin_dict,
              "small_strain_modulus_pa": truth_mech.E, "twin_dofs": int(twin.model.static.n_free),
+             "model_form_differences": tw.model_form_differences(twin),
              "sensor_r0_ohm": r0.tolist(), "markers_reference_m": markers_ref.tolist(),
              "camera_truth": asdict(cam),
              "sessions": session_truth, "wall_s": time.time() - t0}
     effects = ", ".join(cfg.effects) or "none"
-    ds.write_dataset(out, {"device": cfg.rig, "description": f"synthetic {cfg.rig}, effects: {effects}, seed {cfg.seed}"},
+    ds.write_dataset(out, {"device": cfg.body, "description": f"synthetic {cfg.body}, effects: {effects}, seed {cfg.seed}"},
                      camera_calibration(cam, cfg), recordings, truth)
     return out
 
@@ -296,7 +297,7 @@ def record_clip(cfg: LabConfig, out: Path, n_frames: int = 8, session: str = "tr
     pos = _spline(sol["t"], tw.point_positions(twin, sol["U"], ref, sol["base_moment"]), t_f)
     cam = cam_mod.default_camera(cfg.rig)
     rng = _rng(cfg, "calib", 1)
-    frames = cam_mod.render_clip(cam, pos, rng, base=False, body_band_m=cam_mod.BODY_BAND_M[cfg.rig])  # our base point is in pos
+    frames = cam_mod.render_clip(cam, pos, rng, base=False, body_band_m=cam_mod.BODY_BAND_M[cfg.body])  # our base point is in pos
     targets = cam_mod.calibration_views(cam, rng)
     plane, origin, axes = cam_mod.plane_view(cam, rng)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))

@@ -1,11 +1,14 @@
 """The mechanical twin of both rigs: a finer mesh, a Yeoh law and physics the estimator lacks.
 
 The twin reuses fem_jax's solver (its Newton and elements are verified), but it is a different
-model from the estimator's (the device files meshes/strip.toml, finger.toml), on purpose:
+model from the estimator's (the device files meshes/strip.toml, finger.toml, finger_bellows.toml),
+on purpose. `model_form_differences` lists them per body, with the figures of the built twin and
+the estimator's device file; the recorder writes that list into every truth.json, so a
+diagnosis can be scored against it:
 
 | | estimator | twin |
 |---|---|---|
-| mesh | strip 2,700 / finger 4,887 DOFs | strip 8,505 / finger 15,354 DOFs (graded to 1.5 mm at the walls) |
+| mesh | the device file's (strip 1,188 / finger 4,887 / bellows 39,663 DOFs) | its own, finer, not nested (strip 8,505 / finger 15,354 graded to 1.5 mm at the walls / bellows 3.5 mm cells) |
 | material | Neo-Hookean, nu = 0.45 | Yeoh (C20 = 0.2 C10 built in; more with the stiffening effect), nu = 0.45 |
 | moduli | strip 30 MPa, finger 1.37 MPa (the paper's) | strip 40 MPa, finger 1.20 MPa (truth, in truth.json only) |
 | contact | 2-3 mm pads at the estimator's points | 5 mm pads anywhere (a load between two grid pads is split linearly between them) |
@@ -26,7 +29,8 @@ Mechanical effects (off by default; magnitudes in the effect configuration, see 
   the solved body is turned rigidly by theta = M_y / k, M_y the base moment of the support
   reactions (a first-order composition: the dead loads' lines of action are not re-turned).
 - contact-location error: see protocols.py (the arm's pad shifted along the finger).
-- chamber wall thickness (finger): side walls and roof scaled by (1 + delta) -- a new mesh.
+- chamber wall thickness (finger): side walls and roof (the bellows: end walls too) scaled by
+  (1 + delta) -- a new mesh.
 """
 from __future__ import annotations
 
@@ -75,8 +79,9 @@ class TwinTruth:
     E: small-strain Young's modulus [Pa] (the long-term modulus E_inf when viscoelastic);
     nu [-]; density [kg/m^3]; c2, c3: Yeoh ratios [-]; pad_radius [m]; layer_EA [N];
     gravity_tilt_deg: mount tilt putting g sin(tilt) into the bending plane (-z) [deg];
-    clamp_k: base rotational stiffness [N m/rad] (inf = rigid); wall_scale: finger side-wall
-    and roof thickness factor [-]; prony: ((g_i, tau_i [s]), ...) relaxation terms."""
+    clamp_k: base rotational stiffness [N m/rad] (inf = rigid); wall_scale: finger wall
+    thickness factor [-] (DESIGNS: which walls); prony: ((g_i, tau_i [s]), ...) relaxation
+    terms; body: the design on the rig (BODIES; "" = the rig's first)."""
 
     rig: str
     E: float
@@ -90,11 +95,25 @@ class TwinTruth:
     clamp_k: float = float("inf")
     wall_scale: float = 1.0
     prony: tuple = ()
+    body: str = ""
+
+    def __post_init__(self):
+        if not self.body:
+            object.__setattr__(self, "body", BODIES[self.rig][0])
+        if self.body not in BODIES[self.rig]:
+            raise ValueError(f"body {self.body!r} is not a body of the {self.rig} rig; it has {BODIES[self.rig]}")
 
 
 TRUTH_DEFAULTS = {"strip": dict(E=40e6, density=1200.0), "finger": dict(E=1.20e6, density=1100.0)}
-TWIN_MAX_CELL = {"strip": (0.003, 0.005, 0.000667), "finger": (0.010, 0.009, 0.0105)}
-TWIN_MIN_CELL = {"strip": None, "finger": 0.0015}
+# each rig's bodies, by the id of the shipped device the estimator uses for it (the first is
+# the rig's default); the bellows finger replaces the box one once its bundle is recorded
+BODIES = {"strip": ("strip",), "finger": ("finger", "finger_bellows")}
+# the twin's own mesh per body: finer than the estimator's (meshes/*.toml), not nested in it --
+# the bellows' 3.5 mm cells against the estimator's 5 mm (its distance to a converged answer:
+# experiments/lab/README.md)
+TWIN_MAX_CELL = {"strip": (0.003, 0.005, 0.000667), "finger": (0.010, 0.009, 0.0105),
+                 "finger_bellows": (0.0035, 0.0035, 0.0035)}
+TWIN_MIN_CELL = {"strip": None, "finger": 0.0015, "finger_bellows": None}
 PAD_STEP = 0.0025  # [m] spacing of the twin's load-point grid
 PAD_X0 = 0.010  # [m] first grid point
 PAD_END_MARGIN = 0.0025  # [m] the finger's last grid point lies this far from its tip
@@ -102,8 +121,10 @@ SENSOR_TAPS = np.linspace(0.0, 0.080, 9)  # [m] tap positions along the sensor: 
 # [m] bending length over which the sensor (and, in the finger, the steel layer it is glued to)
 # smooths the body's surface line: a beam of bending stiffness EI on a foundation of modulus k
 # follows only wavelengths above (4 EI / k)^(1/4): 0.2 x 8 mm steel (EI = 1.1e-3 N m^2) on the
-# 3 mm elastomer base (k ~ E b / t = 3.2e6 Pa) gives 6 mm; the strip's bare sensor in its slit ~2 mm
-SENSOR_SMOOTHING = {"strip": 0.002, "finger": 0.006}
+# 3 mm elastomer base (k ~ E b / t = 3.2e6 Pa) gives 6 mm; the bellows' base (15.5 mm) is deeper
+# than that wavelength, so the foundation's depth is the wavelength itself, k ~ E b / L:
+# L^3 = 4 EI / (E b) gives 7.7 mm; the strip's bare sensor in its slit ~2 mm
+SENSOR_SMOOTHING = {"strip": 0.002, "finger": 0.006, "finger_bellows": 0.0077}
 
 
 @dataclass(frozen=True)
@@ -122,16 +143,20 @@ class Twin:
     base: np.ndarray
 
 
-def _finger_design(truth: TwinTruth, directory: Path) -> Path:
-    g = pm.FingerGeometry()
-    if truth.wall_scale != 1.0:  # a different body: its own files, never the shipped ones
-        g = replace(g, side_wall=g.side_wall * truth.wall_scale, roof=g.roof * truth.wall_scale)
-    return pm.write_finger_device(g, directory, f"finger_twin_walls_{truth.wall_scale:.4f}")
+def _finger_design(g, walls: tuple):
+    """(truth, dir) -> .toml of the finger design g whose wall fields `walls` the wall-thickness
+    effect scales (a different body: its own files, never the shipped ones)."""
+    def write(truth: TwinTruth, directory: Path) -> Path:
+        scaled = replace(g, **{w: getattr(g, w) * truth.wall_scale for w in walls}) if truth.wall_scale != 1.0 else g
+        return pm.write_finger_device(scaled, directory, f"{truth.body}_twin_walls_{truth.wall_scale:.4f}")
+    return write
 
 
-# each rig's body: its parametric design written as a device file (rig -> (truth, dir) -> .toml)
+# each body's parametric design written as a device file (body -> (truth, dir) -> .toml); the
+# bellows' walls that unfold (end walls), its side walls and roofs all scale with the effect
 DESIGNS = {"strip": lambda truth, d: pm.write_strip_device(pm.StripGeometry(), d, "strip_twin"),
-           "finger": _finger_design}
+           "finger": _finger_design(pm.FingerGeometry(), ("side_wall", "roof")),
+           "finger_bellows": _finger_design(pm.BellowsFingerGeometry(), ("end_wall", "side_wall", "roof"))}
 # [m] how far the load-point grid stops short of the tip: the strip's pad fits on the body, the
 # finger's arm stops PAD_END_MARGIN short of its end wall
 PAD_END = {"strip": lambda truth: truth.pad_radius, "finger": lambda truth: PAD_END_MARGIN}
@@ -148,13 +173,11 @@ def _body_dir(stl_dir: Path | None) -> Path:
 
 
 def build_twin(truth: TwinTruth, stl_dir: Path | None = None) -> Twin:
-    """Mesh and assemble the twin of truth.rig ("strip" or "finger") from its parametric design
+    """Mesh and assemble the twin of truth.body (on the rig truth.rig) from its parametric design
     (fem_jax.parametric), on the twin's own finer mesh; stl_dir: where its body files go."""
-    rig = truth.rig
-    if rig not in DESIGNS:
-        raise ValueError(f"unknown rig {rig!r}; the lab has {tuple(DESIGNS)}")
-    dev = dv.load(DESIGNS[rig](truth, _body_dir(stl_dir)))
-    mesh = dv.device_mesh(dev, max_cell=TWIN_MAX_CELL[rig], min_cell=TWIN_MIN_CELL[rig], grade_at=None)
+    rig, body = truth.rig, truth.body
+    dev = dv.load(DESIGNS[body](truth, _body_dir(stl_dir)))
+    mesh = dv.device_mesh(dev, max_cell=TWIN_MAX_CELL[body], min_cell=TWIN_MIN_CELL[body], grade_at=None)
     # the load-point grid on the face the device's pads sit on, pushing as they do; the taps
     # along its sensor line; the base point at the markers' height at the clamp
     face = dev.pads[0]
@@ -171,6 +194,35 @@ def build_twin(truth: TwinTruth, stl_dir: Path | None = None) -> Twin:
     mesh = with_sets(mesh, point_sets={"taps": taps})
     model = build_model(mesh, law, pads=pads, constraint_EA=ea)
     return Twin(truth, model, pad_x, taps, markers, base)
+
+
+def model_form_differences(twin: Twin) -> list[dict]:
+    """What the twin of twin.truth.body does differently from the estimator's model of it (its
+    device file), with no effect on: [{"what", "estimator", "twin", "why"}], each physically
+    motivated -- the gap calibration cannot fit away (experiments.lab.fidelity measures it)."""
+    t, dev = twin.truth, dv.load(twin.truth.body)
+    est_model_dofs = dv.device_model(dev).static.n_free
+    diffs = [
+        dict(what="mesh", estimator=f"{est_model_dofs} DOFs, cells <= {dev.mesh['max_cell']} m",
+             twin=f"{twin.model.static.n_free} DOFs, cells <= {TWIN_MAX_CELL[t.body]} m, min {TWIN_MIN_CELL[t.body]} m",
+             why="a finer mesh than the estimator's, not nested in it: closer to the continuum"),
+        dict(what="material law", estimator=f"{dev.material.law}, nu = {dev.material.nu}",
+             twin=f"Yeoh, C20/C10 = {t.c2}, C30/C10 = {t.c3}, nu = {t.nu}",
+             why="elastomers stiffen at large strain; Neo-Hookean is its small-strain limit"),
+        dict(what="contact", estimator=f"pads of {dev.pads[0].radius * 1e3:g} mm radius at {list(dev.pad_names)}",
+             twin=f"pads of {t.pad_radius * 1e3:g} mm radius every {PAD_STEP * 1e3:g} mm (a load between two split linearly)",
+             why="a real indenter's contact is wider than a point and lands anywhere"),
+        dict(what="sensor", estimator=f"readout {dev.readout['kind']} of point set {dev.readout['set']!r}",
+             twin=f"ink strip: bend between taps of the deformed line smoothed over {SENSOR_SMOOTHING[t.body] * 1e3:g} mm",
+             why="the sensor is a stiff strip that bridges dents shorter than its bending length"),
+        dict(what="gravity", estimator="off", twin="on, across the stiff width (-y)",
+             why="the body has weight; across its width it barely bends it"),
+    ]
+    if dev.layer_EA > 0:
+        diffs.append(dict(what="constraint layer", estimator=f"EA = {dev.layer_EA:g} N", twin=f"EA = {t.layer_EA:g} N",
+                          why="closer to the 3.2e5 N of the 0.2 x 8 mm steel strip; the estimator's penalty stays "
+                              "softer for its Newton's conditioning"))
+    return diffs
 
 
 def pad_shares(twin: Twin, x: np.ndarray) -> np.ndarray:
@@ -312,7 +364,7 @@ def tap_angles(twin: Twin, U: np.ndarray) -> np.ndarray:
     the finger's base). So its tangent at a tap is that of a Gaussian-weighted local linear fit
     of the deformed line, sampled every 0.5 mm. (A rigid turn of the clamp adds the same angle
     to every tap, which segment bends do not see.)"""
-    lam = SENSOR_SMOOTHING[twin.truth.rig]
+    lam = SENSOR_SMOOTHING[twin.truth.body]
     length = float(np.max(twin.model.nodes[:, 0]))
     s = np.arange(0.0, min(SENSOR_TAPS[-1] + 3 * lam, length) + 1e-12, 0.0005)
     line = np.repeat(twin.taps[:1], len(s), 0)
