@@ -8,7 +8,7 @@ diagnosis can be scored against it:
 
 | | estimator | twin |
 |---|---|---|
-| mesh | the device file's (strip 1,188 / finger 4,887 / bellows 39,663 DOFs) | its own, finer, not nested (strip 8,505 / finger 15,354 graded to 1.5 mm at the walls / bellows 3.5 mm cells) |
+| mesh | the device file's (strip 1,188 / finger 4,887 / bellows 39,663 DOFs) | its own, finer, not nested (strip 8,505 / finger 15,354 graded to 1.5 mm at the walls / bellows 55,953 in 4 mm cells) |
 | material | Neo-Hookean, nu = 0.45 | Yeoh (C20 = 0.2 C10 built in; more with the stiffening effect), nu = 0.45 |
 | moduli | strip 30 MPa, finger 1.37 MPa (the paper's) | strip 40 MPa, finger 1.20 MPa (truth, in truth.json only) |
 | contact | 2-3 mm pads at the estimator's points | 5 mm pads anywhere (a load between two grid pads is split linearly between them) |
@@ -109,10 +109,11 @@ TRUTH_DEFAULTS = {"strip": dict(E=40e6, density=1200.0), "finger": dict(E=1.20e6
 # the rig's default); the bellows finger replaces the box one once its bundle is recorded
 BODIES = {"strip": ("strip",), "finger": ("finger", "finger_bellows")}
 # the twin's own mesh per body: finer than the estimator's (meshes/*.toml), not nested in it --
-# the bellows' 3.5 mm cells against the estimator's 5 mm (its distance to a converged answer:
-# experiments/lab/README.md)
+# the bellows' 4 mm cells (55,953 DOFs) against the estimator's 5 mm (39,663): 3.5 mm (88,959)
+# costs 7 s a keyframe against 3.9 s, which would put the finger bundle at ~3.5 h instead of
+# ~2 h on 2 cores (its distance to a converged answer: CHANGELOG.md)
 TWIN_MAX_CELL = {"strip": (0.003, 0.005, 0.000667), "finger": (0.010, 0.009, 0.0105),
-                 "finger_bellows": (0.0035, 0.0035, 0.0035)}
+                 "finger_bellows": (0.004, 0.004, 0.004)}
 TWIN_MIN_CELL = {"strip": None, "finger": 0.0015, "finger_bellows": None}
 PAD_STEP = 0.0025  # [m] spacing of the twin's load-point grid
 PAD_X0 = 0.010  # [m] first grid point
