@@ -187,23 +187,26 @@ class ReducedChain:
     train_s: float
 
 
-def reduced_chain(est: Estimator, mp: ModelParams, progress: bool = False) -> ReducedChain:
+def reduced_chain(est: Estimator, mp: ModelParams, progress: bool = False, cache=None) -> ReducedChain:
     """Train the device's reduced chain at the material mp (it serves other E and scale too: the
     body's energy is linear in E, the scale multiplies stiffness and pressure, and the batched
     estimator moves its predictors with them; the constraint layer's penalty is the inexact
     term). Contact "all" (the strip): the device file's [reduced] box. Contact "one" (the
     finger): REDUCED_SAMPLES_PER_POINT full-order solves at each contact point (the pressure, if
     any, and that pad's force uniform in their ranges), so that one basis spans every point's
-    shapes."""
+    shapes. cache: a directory where each problem is kept under the fingerprint of what it was
+    trained from (`fem_jax.reduced.cached_reduced`; None: train afresh)."""
     import time
     from fem_jax import reduced as rd
 
     t = time.perf_counter()
     params = canonical_params(fem_params(est, mp))
+    name = f"chain_{est.device.id}"
     if not est.moving_contact:
         spec = replace(est.spec, qp="jax")
-        rm = rd.build_reduced(est.model, spec, params, **dv.reduced_training(est.device),
-                              n_predictors=REDUCED_PREDICTORS, progress=progress)
+        opts = dict(dv.reduced_training(est.device), n_predictors=REDUCED_PREDICTORS)
+        rm = rd.cached_reduced(cache, name, est.model, spec, params, opts,
+                               lambda: rd.build_reduced(est.model, spec, params, **opts, progress=progress))
         return ReducedChain({None: (rm, spec)}, time.perf_counter() - t)
     dev, nk = est.device, est.n_known
     pads = dev.contact_pads
@@ -216,19 +219,31 @@ def reduced_chain(est: Estimator, mp: ModelParams, progress: bool = False) -> Re
         rows = slice(k * n, (k + 1) * n)
         samples[rows, :nk] = lo[:nk] + (hi[:nk] - lo[:nk]) * rng.random((n, nk))
         samples[rows, nk + k] = lo[nk + k] + (hi[nk + k] - lo[nk + k]) * rng.random(n)
-    base = rd.build_reduced(est.model, spec_all, params, samples=samples, pod_tol=POD_TOL, ecsw_tol=ECSW_TOL,
-                            n_predictors=0,
-                            progress=progress)
+    base = []  # the one basis, trained when a contact point's problem is not in the cache
+
+    def basis():
+        if not base:
+            base.append(rd.build_reduced(est.model, spec_all, params, samples=samples, pod_tol=POD_TOL,
+                                         ecsw_tol=ECSW_TOL, n_predictors=0, progress=progress))
+        return base[0]
+
     # one inverse problem (the spec's pad) re-pointed per contact point by swapping that pad's
     # projected load into the spec pad's row, as `Estimator.model_for` does on the full model:
     # one compilation serves every point
     spec = dv.device_spec(est.model, dev, params, pads=est.spec.actuators[nk:], qp="jax")
     names = est.model.static.pad_names
     j = names.index(spec.actuators[nk])
-    samples = rd.predictor_samples(spec, REDUCED_PREDICTORS)
-    rms = [rd.with_predictors(replace(base, pad_r=base.pad_r.at[j].set(base.pad_r[names.index(p)])), spec, params,
-                              samples, progress)
-           for p in pads]
+    predictors = rd.predictor_samples(spec, REDUCED_PREDICTORS)
+    opts = dict(samples=samples.tolist(), pod_tol=POD_TOL, ecsw_tol=ECSW_TOL, n_predictors=REDUCED_PREDICTORS,
+                all_pads=list(pads))
+
+    def repointed(p):
+        b = basis()
+        return rd.with_predictors(replace(b, pad_r=b.pad_r.at[j].set(b.pad_r[names.index(p)])), spec, params,
+                                  predictors, progress)
+
+    rms = [rd.cached_reduced(cache, f"{name}_{p}", est.model, spec, params, dict(opts, point=p),
+                             lambda p=p: repointed(p)) for p in pads]
     n = min(rm.snap_q.shape[0] for rm in rms)  # equal table sizes (a sample may not converge): one compilation
     trim = lambda rm: replace(rm, snap_q=rm.snap_q[:n], snap_lam=rm.snap_lam[:n], snap_dq=rm.snap_dq[:n])
     return ReducedChain({x: (trim(rm), spec) for x, rm in zip(est.pad_x, rms)}, time.perf_counter() - t)

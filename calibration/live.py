@@ -3,7 +3,8 @@
 `live_model` builds what a frame needs from a calibration: the device's estimator at the
 calibrated E and scale and, per contact point used, the deployment reduced model of it
 (`fem_jax.reduced`, the device file's [reduced] training; cached on disk under a fingerprint of
-the device file, the mesh, E, scale and contact point, so a stale one is never used).
+the model's arrays -- mesh, law, pads re-pointed at the contact point -- E, scale, the inverse
+problem and the training options: `reduced.fingerprint`, so a stale one is never used).
 `FrameEstimator` holds a stream's state: the regressor's window of resistances (the strip's CNN
 needs 5 frames: the first are "warming_up"), the newest pressure, the warm start. `run_bench`
 runs a board reader (and optionally a camera tracker) in their own threads, journals every raw
@@ -24,10 +25,8 @@ from __future__ import annotations
 
 import collections
 import dataclasses
-import hashlib
 import json
 import multiprocessing
-import pickle
 import queue
 import sys
 import threading
@@ -40,7 +39,6 @@ import numpy as np
 
 from fem_jax import devices as dv
 from fem_jax import inverse as inv
-from fem_jax.files import atomic_write
 
 from . import chain as ch
 from . import identify as idf
@@ -77,30 +75,17 @@ class LiveModel:
     window: int
 
 
-def _fingerprint(est: ch.Estimator, mp: ch.ModelParams, pad_x, training: dict) -> str:
-    dev = est.device
-    h = hashlib.sha256(Path(dev.path).read_bytes() if Path(dev.path).exists() else dev.id.encode())
-    h.update(json.dumps({"nodes": int(est.model.nodes.shape[0]), "E": float(np.exp(mp.log_E)),
-                         "scale": float(np.exp(mp.log_scale)), "pad": pad_x, "reduced": training},
-                        sort_keys=True, default=str).encode())
-    return h.hexdigest()[:16]
-
-
-def _reduced_problem(est: ch.Estimator, mp: ch.ModelParams, params, pad_x, training: dict, cache: Path | None,
+def _reduced_problem(est: ch.Estimator, params, pad_x, training: dict, cache: Path | None,
                      progress: bool):
     """The deployment reduced model of the estimator at contact point pad_x (None: all pads),
-    trained at params, from the cache when its fingerprint matches."""
+    trained at params, from the cache when one was saved there from exactly the same model,
+    material, problem and training (`fem_jax.reduced.cached_reduced`)."""
     from fem_jax import reduced as rd
 
     spec = dataclasses.replace(est.spec, qp="jax")
-    name = f"live_{est.device.id}_{_fingerprint(est, mp, pad_x, training)}.pkl"
-    path = None if cache is None else Path(cache) / name
-    if path is not None and path.exists():
-        with open(path, "rb") as fh:
-            return pickle.load(fh), spec
-    rm = rd.build_reduced(est.model_for(pad_x), spec, params, **training, progress=progress)
-    if path is not None:
-        atomic_write(path, pickle.dumps(rm))
+    model = est.model_for(pad_x)
+    rm = rd.cached_reduced(cache, f"live_{est.device.id}", model, spec, params, training,
+                           lambda: rd.build_reduced(model, spec, params, **training, progress=progress))
     return rm, spec
 
 
@@ -118,7 +103,7 @@ def live_model(device, regressor, mp: ch.ModelParams, board: dict, pads=(), cach
         raise ValueError(f"{dev.id}: one contact a frame: give the contact points the stream uses "
                          f"(of {[round(x * 1e3, 1) for x in est.pad_x]} mm)")
     training = dv.reduced_training(dev) | (training or {})
-    problems = {x: _reduced_problem(est, mp, params, x, training, cache, progress) for x in points}
+    problems = {x: _reduced_problem(est, params, x, training, cache, progress) for x in points}
     window = idf.WINDOW if dev.readout["regressor"] == "cnn_window" else 1
     targets = jax.jit(lambda x: rg.apply(regressor, x[None])[0])
     return LiveModel(est, regressor, mp, params, dict(board), problems, targets, window)

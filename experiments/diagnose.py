@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import pickle
 import time
 from pathlib import Path
 
@@ -35,20 +34,6 @@ def calibrate(est, data, key, out: Path, calibration: Path | None):
     reg, mp, info = idf.staged_calibration(est, data, key)
     idf.save_calibration(out / "calibration.npz", data.device, reg, mp)
     return reg, mp, info
-
-
-def reduced_chain(est, mp, cache: Path):
-    """The rig's reduced chain, trained once per rig and mesh and cached (pickle of arrays)."""
-    from calibration import chain as ch
-
-    path = cache / f"reduced_{est.rig}_{est.model.nodes.shape[0]}.pkl"
-    if path.exists():
-        with open(path, "rb") as fh:
-            return pickle.load(fh)
-    red = ch.reduced_chain(est, mp, progress=True)
-    from fem_jax.files import atomic_write
-    atomic_write(path, pickle.dumps(red))
-    return red
 
 
 def plots(out: Path, ctx, base, final, result):
@@ -155,7 +140,7 @@ def run(dataset: Path, out: Path, seed: int = 0, calibration: Path | None = None
     say(f"{dataset}: {data.rig}, sessions {sorted(data.frames)}; calibrating")
     reg, mp, info = calibrate(est, data, jax.random.PRNGKey(seed), out, calibration)
     say("reduced chain")
-    red = reduced_chain(est, mp, cache)
+    red = ch.reduced_chain(est, mp, progress=True, cache=cache)  # kept under its fingerprint
     ctx = dg.make_context(est, red, reg, mp, data)
     result = dg.diagnose(ctx, progress=say)
     sw = result["weights"]

@@ -30,9 +30,13 @@ full model is measured (`experiments.bench_estimate`), not assumed.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
+import json
 import sys
+import zipfile
 from dataclasses import dataclass, field
 from functools import partial
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -498,3 +502,80 @@ def error_over_box(rm: ReducedModel, spec: est.InverseSpec, params: Params, n: i
                 unknown_max_abs={a: float(unknown_err[:, i].max()) if len(unknown_err) else float("nan")
                                  for i, a in enumerate(names)},
                 per_sample=dict(markers_pct_of_length=marker_pct, unknown_abs=unknown_err.tolist()))
+
+
+# ---------------------------------------------------------------- on disk, under a fingerprint
+
+REDUCED_FORMAT = "fem_jax.reduced/1"
+# the ReducedModel's own arrays (`full` is rebuilt from the device; eff_V is a dict)
+_ARRAYS = ("V", "gp_B", "gp_w", "vol_1", "vol_2", "vol_3", "bar_x0", "bar_V", "pad_r", "grav_r",
+           "snap_q", "snap_lam", "snap_dq", "snap_material")
+
+
+def fingerprint(model: Model, spec: est.InverseSpec, params: Params, options: dict) -> str:
+    """sha256 (hex) of everything a trained reduced model depends on: every array of the full
+    model (mesh, quadrature, held dofs, pads, constraint layer, chamber, effectors), its
+    material law and set names, the params it was trained at, the inverse problem it was
+    trained for (actuators, bounds, readout) and the training options (JSON-able dict). A
+    change of any of them gives another fingerprint: a stale model is never loaded."""
+    h = hashlib.sha256(REDUCED_FORMAT.encode())
+    for leaf in jax.tree_util.tree_leaves((model, params)):
+        a = np.ascontiguousarray(np.asarray(leaf))
+        h.update(f"{a.dtype}{a.shape}".encode())
+        h.update(a.tobytes())
+    st = model.static
+    h.update(repr((st.material, st.pad_names, st.effector_names, st.n_free, spec)).encode())
+    h.update(json.dumps(options, sort_keys=True, default=str).encode())
+    return h.hexdigest()
+
+
+def save_reduced(path, rm: ReducedModel, fp: str) -> Path:
+    """Write rm to path (.npz, atomically) under the fingerprint fp (`fingerprint` of what it was
+    trained from): plain arrays and JSON, nothing pickled. The full model is not stored (it is
+    rebuilt from its device file and checked against fp on loading)."""
+    import io
+    from .files import atomic_write
+
+    s = rm.static
+    meta = dict(format=REDUCED_FORMAT, fingerprint=fp, eff_names=sorted(rm.eff_V),
+                static=dict(n_modes=s.n_modes, n_points=s.n_points, pod_error=s.pod_error,
+                            ecsw_error=s.ecsw_error, n_snapshots=s.n_snapshots, info=s.info))
+    arrays = {k: np.asarray(getattr(rm, k)) for k in _ARRAYS}
+    arrays.update({f"eff_V.{k}": np.asarray(v) for k, v in rm.eff_V.items()})
+    buf = io.BytesIO()
+    np.savez(buf, meta=np.frombuffer(json.dumps(meta).encode(), np.uint8), **arrays)
+    return atomic_write(path, buf.getvalue())
+
+
+def load_reduced(path, model: Model, fp: str) -> ReducedModel | None:
+    """The reduced model stored at path if it was trained from exactly what fp fingerprints
+    (model is its full model), else None: absent, stale (another fingerprint) or unreadable
+    -- the caller trains a new one. Never unpickles (a crafted file cannot run code)."""
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            meta = json.loads(z["meta"].tobytes().decode())
+            if meta.get("format") != REDUCED_FORMAT or meta.get("fingerprint") != fp:
+                return None
+            arrays = {k: jnp.asarray(z[k]) for k in _ARRAYS}
+            eff_V = {k: jnp.asarray(z[f"eff_V.{k}"]) for k in meta["eff_names"]}
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile, json.JSONDecodeError, UnicodeDecodeError):
+        return None
+    if arrays["V"].shape[0] != model.static.n_free:
+        return None
+    return ReducedModel(full=model, eff_V=eff_V, static=ReducedStatic(**meta["static"]), **arrays)
+
+
+def cached_reduced(directory, name: str, model: Model, spec: est.InverseSpec, params: Params, options: dict,
+                   train) -> ReducedModel:
+    """The reduced model `train()` would build from (model, spec, params, options), read from
+    directory/<name>_<fingerprint[:16]>.npz when one was saved there under the same fingerprint,
+    else trained and saved there (directory None: always trained, nothing saved)."""
+    if directory is None:
+        return train()
+    fp = fingerprint(model, spec, params, options)
+    path = Path(directory) / f"{name}_{fp[:16]}.npz"
+    rm = load_reduced(path, model, fp)
+    if rm is None:
+        rm = train()
+        save_reduced(path, rm, fp)
+    return rm

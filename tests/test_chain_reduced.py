@@ -13,11 +13,17 @@ from fem_jax.model import full_displacement, make_params
 from fem_jax.solver import equilibrium
 
 
-def test_reduced_chain_matches_the_full_chain(small_finger, small_finger_dev):
+def test_reduced_chain_matches_the_full_chain(small_finger, small_finger_dev, tmp_path):
     model, mat = small_finger, small_finger_dev.material
     spec = dv.device_spec(model, small_finger_dev, dv.device_params(model, small_finger_dev), pads=model.static.pad_names[0])
     est = ch.Estimator(small_finger_dev, model, spec, (0.02,))
-    red = ch.reduced_chain(est, ch.model_params(mat.E))
+    red = ch.reduced_chain(est, ch.model_params(mat.E), cache=tmp_path)
+    # kept under its fingerprint: read back, not retrained
+    again = ch.reduced_chain(est, ch.model_params(mat.E), cache=tmp_path)
+    assert len(list(tmp_path.glob("chain_finger_small_*.npz"))) == 1
+    for (a, _), (b, _) in zip(red.problems.values(), again.problems.values()):
+        assert np.array_equal(np.asarray(a.V), np.asarray(b.V)) and np.array_equal(np.asarray(a.snap_q), np.asarray(b.snap_q))
+    assert again.train_s < 0.5 * red.train_s
     mp = ch.model_params(1.2 * mat.E, 0.9)  # not the training material
     pressures, forces = np.array([0.0, 8e3, 15e3, 20e3]), np.array([1.0, 0.0, 2.0, 3.5])
     targets = []

@@ -1,6 +1,8 @@
 """The reduced-order model: exact projection of the full model's energy terms, its tangent
 against central differences, ECSW's fit, equilibria and estimates at actuation it was not
 trained on against the full model."""
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -106,3 +108,30 @@ def test_training_samples_of_the_wrong_shape_are_refused(finger_rom):
     model, p, spec, _ = finger_rom
     with pytest.raises(ValueError, match=r"samples must have shape \(k, 2\)"):
         rd.build_reduced(model, spec, p, samples=np.zeros((4, 3)), progress=False)
+
+
+def test_a_saved_reduced_model_loads_only_under_its_own_fingerprint(finger_rom, tmp_path):
+    model, p, spec, rm = finger_rom
+    opts = dict(n_samples=12, pod_tol=1e-5, ecsw_tol=1e-4)
+    fp = rd.fingerprint(model, spec, p, opts)
+    path = rd.save_reduced(tmp_path / "rm.npz", rm, fp)
+    back = rd.load_reduced(path, model, fp)
+    for a, b in zip(jax.tree_util.tree_leaves(rm), jax.tree_util.tree_leaves(back)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert back.static.n_modes == rm.static.n_modes and back.full is model
+    # anything it was trained from, changed, is another fingerprint: never loaded
+    stale = [rd.fingerprint(model, spec, p._replace(E=p.E * 1.01), opts),
+             rd.fingerprint(model, spec, p, dict(opts, n_samples=13)),
+             rd.fingerprint(model, dataclasses.replace(spec, upper=tuple(2 * u for u in spec.upper)), p, opts),
+             rd.fingerprint(dataclasses.replace(model, nodes=model.nodes * 1.001), spec, p, opts)]
+    assert len(set(stale + [fp])) == 5
+    assert all(rd.load_reduced(path, model, f) is None for f in stale)
+    truncated = tmp_path / "cut.npz"
+    truncated.write_bytes(path.read_bytes()[:-100])
+    assert rd.load_reduced(truncated, model, fp) is None and rd.load_reduced(tmp_path / "none.npz", model, fp) is None
+    # the cache trains once, then reads
+    calls = []
+    train = lambda: calls.append(1) or rm
+    first = rd.cached_reduced(tmp_path / "cache", "t", model, spec, p, opts, train)
+    again = rd.cached_reduced(tmp_path / "cache", "t", model, spec, p, opts, train)
+    assert len(calls) == 1 and first is rm and np.array_equal(np.asarray(again.V), np.asarray(rm.V))
