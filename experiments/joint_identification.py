@@ -138,7 +138,9 @@ def run_rig(rig, data_dir, out_dir, stride, steps, key, reduced=False, reduced_c
                                                            else opts.n_chain)))}
     staged = {"E": float(np.exp(mp.log_E)), "scale": float(np.exp(mp.log_scale)),
               "score": score(est, mp, reg, data, stride, with_camera=True)}
-    red = ch.reduced_chain(est, mp, progress=True) if reduced or opts.chain == "reduced" else None
+    # kept under its fingerprint in the output folder: a resumed or repeated run reads it back
+    red = (ch.reduced_chain(est, mp, progress=True, cache=out_dir / "cache")
+           if reduced or opts.chain == "reduced" else None)
     if reduced:
         staged["score_reduced"] = score_reduced(est, red, mp, reg, data, staged["score"])
         res["reduced_train_s"] = red.train_s
