@@ -142,9 +142,10 @@ def _accuracy(device: str, model, params, max_dofs: int) -> dict:
         deflections.append(d if bool(r.converged) else np.nan)
         dofs.append(int(m.static.n_free))
     d0, finest = deflections[0], deflections[-1]
-    out = dict(reference_dofs=dofs[-1], tip_deflection_mm=round(1e3 * d0, 4),
-               refined_dofs=dofs[1:], refined_tip_deflection_mm=[round(1e3 * d, 4) for d in deflections[1:]],
-               discretization_err_pct=round(100 * (d0 - finest) / finest, 3),
+    num = lambda x, digits: round(float(x), digits) if np.isfinite(x) else None  # JSON has no NaN: an unconverged mesh
+    out = dict(reference_dofs=dofs[-1], tip_deflection_mm=num(1e3 * d0, 4),
+               refined_dofs=dofs[1:], refined_tip_deflection_mm=[num(1e3 * d, 4) for d in deflections[1:]],
+               discretization_err_pct=num(100 * (d0 - finest) / finest, 3),
                discretization_reference=f"the finest nested refinement ({dofs[-1]} DOFs, {dofs[-1] / dofs[0]:.1f}x)")
     extrapolated, order = richardson(deflections) if len(deflections) == 3 else (None, None)
     out.update(convergence_order=None if order is None else round(order, 2),
