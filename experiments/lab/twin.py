@@ -204,7 +204,7 @@ def model_form_differences(twin: Twin) -> list[dict]:
     t, dev = twin.truth, dv.load(twin.truth.body)
     est_model_dofs = dv.device_model(dev).static.n_free
     diffs = [
-        dict(what="mesh", estimator=f"{est_model_dofs} DOFs, cells <= {dev.mesh['max_cell']} m",
+        dict(what="mesh", estimator=f"{est_model_dofs} DOFs, cells <= {[float(c) for c in dev.mesh['max_cell']]} m",
              twin=f"{twin.model.static.n_free} DOFs, cells <= {TWIN_MAX_CELL[t.body]} m, min {TWIN_MIN_CELL[t.body]} m",
              why="a finer mesh than the estimator's, not nested in it: closer to the continuum"),
         dict(what="material law", estimator=f"{dev.material.law}, nu = {dev.material.nu}",
