@@ -24,8 +24,8 @@ import numpy as np
 
 from fem_jax import devices as dv
 from fem_jax import inverse as inv
-from fem_jax.model import Model, effector_positions
-from fem_jax.solver import canonical_params
+from fem_jax.model import Model, effector_positions, embedded_positions, full_displacement
+from fem_jax.solver import canonical_params, equilibrium
 
 
 class ModelParams(NamedTuple):
@@ -125,13 +125,17 @@ def known_values(est: Estimator, pressure) -> jnp.ndarray:
     return jnp.reshape(jnp.asarray(measured_pressure(est, pressure), float), (1,))
 
 
-def estimate_frames(est: Estimator, mp: ModelParams, targets, pressure, pad_x, progress=False):
+def estimate_frames(est: Estimator, mp: ModelParams, targets, pressure, pad_x, progress=False,
+                    red: "ReducedChain | None" = None):
     """Run the estimator over frames (warm-started): targets (n, m), pressure (n,) [Pa], pad_x
     (n,) [m] contact point per frame (contact "one"). Returns force (n,) [N] (contact "one": the
     contact force; else NaN), markers (n, n_markers, 2) [m], status (n,) (inverse.Status; POOR_FIT and every
-    other non-CONVERGED frame is a failed frame). ValueError for a measured pressure out of range."""
+    other non-CONVERGED frame is a failed frame). ValueError for a measured pressure out of range.
+    red: run the frames on this reduced chain instead, batched (`estimate_frames_reduced`)."""
     from tqdm import tqdm
 
+    if red is not None:
+        return estimate_frames_reduced(est, red, mp, targets, pressure, pad_x)
     params = canonical_params(fem_params(est, mp))
     spec = est.spec
     n = len(targets)
@@ -150,6 +154,25 @@ def estimate_frames(est: Estimator, mp: ModelParams, targets, pressure, pad_x, p
             force[k] = float(res.lam[est.n_known])
         prev = res if status[k] == inv.Status.CONVERGED else None
     return force, markers, status
+
+
+def forward_markers(est: Estimator, mp: ModelParams, pressure, u0=None, red: "ReducedChain | None" = None):
+    """The forward model at chamber pressure [Pa] and no contact load: (markers (n_markers, 2) [m],
+    EquilibriumResult), differentiable in mp (implicitly). red: on this reduced chain (its
+    result.u is then the reduced coordinates q, the warm start u0 too; markers NaN when the
+    reduced Newton did not converge) -- the pressure's shapes are in every contact point's basis."""
+    p = fem_params(est, mp)._replace(pressure=jnp.asarray(pressure, float))
+    if red is None:
+        res = equilibrium(est.model, p, u0=u0)
+        return effector_positions(est.model, full_displacement(est.model, res.u), "markers")[:, (0, 2)], res
+    from fem_jax import batch as bt
+    from fem_jax import reduced as rd
+
+    rm = next(iter(red.problems.values()))[0]
+    res = rd.reduced_equilibrium(rm, jax.lax.stop_gradient(canonical_params(p)), u0)
+    q = bt.implicit_equilibrium(rm, canonical_params(p), res.u)
+    markers = embedded_positions(est.model, "markers", rd.effector_displacements(rm, q, "markers"))[:, (0, 2)]
+    return jnp.where(res.converged, markers, jnp.nan), res
 
 
 def chain_frame(est: Estimator, mp: ModelParams, target, pressure, pad_x, previous=None):

@@ -165,12 +165,6 @@ def fit_regressor(data: RigData, key, steps: int = 3000, lr: float = 2e-3, batch
 # ---------------------------------------------------------------- E from the pressure sweeps
 
 
-def _forward_markers(est: ch.Estimator, mp: ch.ModelParams, pressure, u0):
-    p = ch.fem_params(est, mp)._replace(pressure=jnp.asarray(pressure, float))
-    res = equilibrium(est.model, p, u0=u0)
-    return effector_positions(est.model, full_displacement(est.model, res.u), "markers")[:, (0, 2)], res
-
-
 def sweep_frames(data: RigData, n: int = 12) -> np.ndarray:
     """Indices of n sweep frames spread over the upper 70 % of the pressure range (informative)."""
     p = data.frames["sweep"].pressure
@@ -178,9 +172,11 @@ def sweep_frames(data: RigData, n: int = 12) -> np.ndarray:
     return idx[np.linspace(0, len(idx) - 1, n).astype(int)]
 
 
-def fit_E_sweeps(est: ch.Estimator, data: RigData, E0: float, iters: int = 6, n_frames: int = 12) -> dict:
+def fit_E_sweeps(est: ch.Estimator, data: RigData, E0: float, iters: int = 6, n_frames: int = 12,
+                 red: ch.ReducedChain | None = None) -> dict:
     """Stage 2 (finger): Gauss-Newton on log E of the forward markers at the measured sweep
-    pressures against the camera markers. Returns E [Pa], the marker RMS [m] per iteration."""
+    pressures against the camera markers (red: the reduced chain's forward model). Returns E
+    [Pa], the marker RMS [m] per iteration."""
     f = data.frames["sweep"]
     # every pressure: the frame choice depends on them (a NaN hides in p.max())
     _require_finite("fit_E_sweeps", "sweep", np.arange(len(f.pressure)), f.pressure)
@@ -193,7 +189,7 @@ def fit_E_sweeps(est: ch.Estimator, data: RigData, E0: float, iters: int = 6, n_
         r, J = [], []
         for j, k in enumerate(idx):
             def fwd(le):
-                m, res = _forward_markers(est, ch.ModelParams(le, jnp.asarray(0.0)), f.pressure[k], u[j])
+                m, res = ch.forward_markers(est, ch.ModelParams(le, jnp.asarray(0.0)), f.pressure[k], u[j], red)
                 return m, res.u
             (m, u_new), (dm, _) = jax.jvp(fwd, (jnp.asarray(logE),), (jnp.asarray(1.0),))
             u[j] = u_new
@@ -219,16 +215,18 @@ def contact_frames(frames: Frames, stride: int = 1) -> np.ndarray:
     return np.flatnonzero(frames.force > CONTACT_N)[::stride]
 
 
-def fit_scale(est: ch.Estimator, mp: ch.ModelParams, targets, frames: Frames, idx, session: str = "val") -> float:
+def fit_scale(est: ch.Estimator, mp: ch.ModelParams, targets, frames: Frames, idx, session: str = "val",
+              red: ch.ReducedChain | None = None) -> float:
     """Stage 3: s* minimising the force error, from the estimate at scale 1 (force ∝ s).
 
     targets (n, m) shape targets of the frames idx (n,) of `frames` (session `session`, for
-    messages); frames whose estimate is not CONVERGED are left out. FitError, naming the frames,
+    messages; red: estimated on this reduced chain); frames whose estimate is not CONVERGED are
+    left out. FitError, naming the frames,
     on non-finite targets or measured forces, or when no frame gives a force."""
     _require_finite("fit_scale", session, idx, targets, frames.force[idx])
     mp1 = mp._replace(log_scale=jnp.asarray(0.0))
     F_hat, _, status = ch.estimate_frames(est, mp1, targets, frames.pressure[idx],
-                                          np.array(frames.pads)[frames.pad[idx]], progress=True)
+                                          np.array(frames.pads)[frames.pad[idx]], progress=True, red=red)
     ok = status == inv.Status.CONVERGED
     F = frames.force[idx]
     s = float(np.sum(F_hat[ok] * F[ok]) / np.sum(F_hat[ok] ** 2)) if ok.any() else np.nan
@@ -239,20 +237,21 @@ def fit_scale(est: ch.Estimator, mp: ch.ModelParams, targets, frames: Frames, id
     return s
 
 
-def staged_calibration(est: ch.Estimator, data: RigData, key, stride: int = 8):
+def staged_calibration(est: ch.Estimator, data: RigData, key, stride: int = 8, red: ch.ReducedChain | None = None):
     """The staged calibration (module docstring, steps 1-3): (regressor params, ModelParams,
     info {"regressor_loss_final", "sweep_marker_rms_m" (when E is identified)}). A device whose
     file identifies neither E nor scale (the strip: no force data, gravity off) keeps its
-    nominal E and scale 1."""
+    nominal E and scale 1. red: steps 2 and 3 on this reduced chain (trained at any material:
+    it serves every E and scale)."""
     reg, hist = fit_regressor(data, key)
     info = {"regressor_loss_final": float(np.mean(hist[-50:]))}
     if not data.device.material.identify:
         return reg, ch.model_params(data.device.material.E, 1.0), info
-    e_fit = fit_E_sweeps(est, data, data.device.material.E)
+    e_fit = fit_E_sweeps(est, data, data.device.material.E, red=red)
     val = data.frames["val"]
     idx = contact_frames(val, stride)
     targets = regressor_targets(reg, data, "val")[np.searchsorted(data.valid["val"], idx)]
-    s = fit_scale(est, ch.model_params(e_fit["E"], 1.0), targets, val, idx)
+    s = fit_scale(est, ch.model_params(e_fit["E"], 1.0), targets, val, idx, red=red)
     info["sweep_marker_rms_m"] = e_fit["marker_rms_m"]
     return reg, ch.model_params(e_fit["E"], s), info
 
@@ -288,7 +287,8 @@ def joint_loss_terms(theta, est: ch.Estimator, data: RigData, batch: dict, key, 
     "chain": validation frame indices through the chain}; key: dropout key (None: the
     deterministic evaluation loss); warm: per-frame previous EstimateResults (warm starts of
     the full chain, updated in place); red: run the chain frames on this batched reduced chain
-    (`reduced_chain_terms`) instead of the full one, frame by frame.
+    (`reduced_chain_terms`) instead of the full one frame by frame, and the sweep frames on its
+    forward model.
     Returns (terms, failed): terms a dict of dimensionless scalars (the loss is their sum);
     failed {frame: status} of the chain frames whose estimate is not Status.CONVERGED
     (POOR_FIT included). Those are left out of the chain terms -- the mean is over the others,
@@ -304,7 +304,7 @@ def joint_loss_terms(theta, est: ch.Estimator, data: RigData, batch: dict, key, 
         f = data.frames["sweep"]
         errs = []
         for k in batch["sweep"]:
-            m, _ = _forward_markers(est, mp, f.pressure[k], None)
+            m, _ = ch.forward_markers(est, mp, f.pressure[k], None, red)
             errs.append(jnp.mean(((m - f.markers[k]) / MARKER_SCALE) ** 2))
         terms["sweep_markers"] = jnp.mean(jnp.stack(errs))
     session = "val"
@@ -477,15 +477,16 @@ def frame_errors(device: dv.Device, markers, cam_markers, F_hat, F, status):
     return marker_pct, force_pct
 
 
-def selection_score(theta, est: ch.Estimator, data: RigData, idx) -> float:
+def selection_score(theta, est: ch.Estimator, data: RigData, idx, red: ch.ReducedChain | None = None) -> float:
     """The scoring metric on validation frames idx that the joint loss never sees: mean
     relative marker error [% of each marker's distance to the base], plus for the finger the
-    mean absolute force error [% of 5 N]; failed frames count as 100 % (`frame_errors`)."""
+    mean absolute force error [% of 5 N]; failed frames count as 100 % (`frame_errors`). red:
+    estimated on this reduced chain."""
     f = data.frames["val"]
     rows = np.searchsorted(data.valid["val"], idx)
     targets = regressor_targets(theta["regressor"], data, "val")[rows]
     pad_x = np.array(f.pads)[f.pad[idx]] if f.pads else np.zeros(len(idx))
-    F_hat, markers, status = ch.estimate_frames(est, theta["model"], targets, f.pressure[idx], pad_x)
+    F_hat, markers, status = ch.estimate_frames(est, theta["model"], targets, f.pressure[idx], pad_x, red=red)
     marker_pct, force_pct = frame_errors(data.device, markers, f.markers[idx], F_hat, f.force[idx], status)
     per_frame = marker_pct.mean(axis=1) + (force_pct if data.device.contact == "one" else 0.0)
     return float(per_frame.mean())
@@ -723,6 +724,7 @@ def joint_fit(theta0: dict, est: ch.Estimator, data: RigData, opts: JointOptions
     on the selection blocks the loss never sees) is evaluated, and the returned theta is the
     best scored one -- so the joint fit cannot return something worse on held-out validation
     data than what it started from. With no selection frames the last theta is returned.
+    red: the chain, sweep and selection frames on this reduced chain (opts.chain "reduced").
 
     checkpoint: file holding the loop's state (`write_checkpoint`), rewritten atomically every
     opts.checkpoint_every steps. An existing one is checked before any work and resumed, in
@@ -764,7 +766,7 @@ def joint_fit(theta0: dict, est: ch.Estimator, data: RigData, opts: JointOptions
     def consider(step, th):
         nonlocal best
         if len(select_idx):
-            score = selection_score(th, est, data, select_idx)
+            score = selection_score(th, est, data, select_idx, red)
             history["selection"].append({"step": step, "score": score})
             if best is None or score < best[0]:
                 best = (score, step, jax.device_get(th))

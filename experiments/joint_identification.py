@@ -28,8 +28,41 @@ from pathlib import Path
 import jax
 import numpy as np
 
-def score(est, mp, reg, data, stride, with_camera):
-    """Scores of one fitted model on the test session (see module docstring)."""
+def push_peaks(force) -> np.ndarray:
+    """Each frame's push peak [N]: the largest measured force (n,) of the run of consecutive
+    frames in contact (> identify.CONTACT_N) it belongs to; NaN out of contact."""
+    from calibration import identify as idf
+
+    force = np.asarray(force, float)
+    contact = force > idf.CONTACT_N
+    run = np.cumsum(np.r_[contact[:1], contact[1:] & ~contact[:-1]])  # push number, counted at each start
+    peaks = np.full(len(force), np.nan)
+    for k in np.unique(run[contact]):
+        members = contact & (run == k)
+        peaks[members] = force[members].max()
+    return peaks
+
+
+def force_err_of_push_peak(F_hat, status, force, idx):
+    """(mean over the frames idx in contact of |F_hat - F| relative to the peak of the push each
+    belongs to [%], the peaks [N]): F_hat (n,) and status (n,) the estimates at idx (n,) of a
+    session whose measured force is force (all its frames: the peak is not sampled); a frame
+    not CONVERGED counts as FAILED_PCT, as in `identify.frame_errors`."""
+    from calibration import identify as idf
+    from fem_jax.inverse import Status
+
+    force = np.asarray(force, float)
+    contact = force[idx] > idf.CONTACT_N
+    peaks = push_peaks(force)[idx][contact]
+    err = np.where(np.asarray(status)[contact] == Status.CONVERGED,
+                   100 * np.abs(np.asarray(F_hat)[contact] - force[idx][contact]) / peaks, idf.FAILED_PCT)
+    return float(err.mean()), sorted({round(float(v), 3) for v in peaks})
+
+
+def score(est, mp, reg, data, stride, with_camera, red=None):
+    """Scores of one fitted model on the test session (see module docstring); red: on this
+    reduced chain. The force errors are also given relative to each push's own peak
+    (`push_peaks` of the measured force): MAE / 5 N flatters pushes that stay well below 5 N."""
     from calibration import chain as ch
     from calibration import identify as idf
     from fem_jax.inverse import Status
@@ -40,19 +73,22 @@ def score(est, mp, reg, data, stride, with_camera):
     targets = idf.regressor_targets(reg, data, "test")[rows]
     pad_x = np.array(f.pads)[f.pad[idx]] if f.pads else np.zeros(len(idx))
     F, contact = f.force[idx], f.force[idx] > idf.CONTACT_N
-    F_hat, markers, status = ch.estimate_frames(est, mp, targets, f.pressure[idx], pad_x, progress=True)
+    F_hat, markers, status = ch.estimate_frames(est, mp, targets, f.pressure[idx], pad_x, progress=True, red=red)
     marker_pct, force_pct = idf.frame_errors(est.device, markers, f.markers[idx], F_hat, F, status)
     out = {"frames": int(len(idx)), "converged": int(np.sum(status == Status.CONVERGED)), "status": status.tolist(),
            "position_err_pct": marker_pct.mean(axis=0).tolist(), "t": f.t[idx].tolist(),
            "markers_est": markers.tolist()}
     if est.moving_contact:
         out["force_err_sensor_pct"] = float(force_pct[contact].mean())
+        out["force_err_sensor_pct_of_push_peak"], out["push_peaks_n"] = force_err_of_push_peak(F_hat, status, f.force, idx)
         out["force_sensor"] = F_hat.tolist()
         out["force_measured"] = F.tolist()
         if with_camera:
-            F_cam, m_cam, st = ch.estimate_frames(est, mp, data.Y["test"][idx], f.pressure[idx], pad_x, progress=True)
+            F_cam, m_cam, st = ch.estimate_frames(est, mp, data.Y["test"][idx], f.pressure[idx], pad_x, progress=True,
+                                                  red=red)
             force_cam_pct = idf.frame_errors(est.device, m_cam, f.markers[idx], F_cam, F, st)[1]
             out["force_err_camera_pct"] = float(force_cam_pct[contact].mean())
+            out["force_err_camera_pct_of_push_peak"] = force_err_of_push_peak(F_cam, st, f.force, idx)[0]
             out["converged_camera"] = int(np.sum(st == Status.CONVERGED))
             out["force_camera"] = F_cam.tolist()
     return out
@@ -87,6 +123,7 @@ def score_reduced(est, red, mp, reg, data, full):
     out["vs_full_markers_max_pct_of_length"] = float(100 * d.max() / length) if d.size else None
     if est.moving_contact:
         out["force_err_sensor_pct"] = float(force_pct[contact].mean())
+        out["force_err_sensor_pct_of_push_peak"], out["push_peaks_n"] = force_err_of_push_peak(F_hat, status, f.force, idx)
         df = np.abs(F_hat[common][both] - np.asarray(full["force_sensor"])[both])
         out["vs_full_force_max_pct_of_5N"] = float(100 * df.max() / idf.FORCE_RANGE) if df.size else None
     return out
@@ -104,6 +141,9 @@ def checkpoint_path(out_dir: Path, rig: str) -> Path:
 # steps at lr 0.03 (14 min in all) overfit its 8 frames (selected on 12 frames, worse test
 # force); 3 random frames a step were noise-dominated. 16 fixed frames x 10 steps (21 min on
 # 2 cores) improved every finger test figure.
+# rigs whose estimator has more free DOFs calibrate on the reduced chain (`chain_engine`): the
+# bellows finger's 39,663 take ~5 s a full-order solve, and a chain frame several
+REDUCED_ABOVE_DOFS = 10_000
 JOINT_OPTIONS = {"strip": dict(steps=10, n_select=24),
                  "finger": dict(steps=10, n_chain=16, n_select=16, lr_model=0.02)}
 
@@ -121,40 +161,58 @@ def bench_fem_discretization(device_id: str, dofs: int,
     return row["discretization_err_pct"]
 
 
-def run_rig(rig, data_dir, out_dir, stride, steps, key, reduced=False, reduced_chain=False):
+def chain_engine(est, choice: str = "auto") -> str:
+    """"full" or "reduced": the chain a rig is calibrated and scored on. auto: the reduced chain
+    (`chain.reduced_chain`, trained on the estimator's own mesh) when that mesh has more than
+    REDUCED_ABOVE_DOFS free DOFs, where the full chain's frame-by-frame solves are too slow to fit
+    on; below it the full chain, which is then the reference."""
+    if choice != "auto":
+        return choice
+    return "reduced" if est.model.static.n_free > REDUCED_ABOVE_DOFS else "full"
+
+
+def run_rig(rig, data_dir, out_dir, stride, steps, key, reduced=False, chain="auto"):
     from calibration import chain as ch
     from calibration import identify as idf
 
     data = idf.prepare(data_dir / f"{rig}_realistic")
     est = ch.make_estimator(data.device)
+    engine = chain_engine(est, chain)
     opts = idf.JointOptions(**(JOINT_OPTIONS[rig] | {"fit_model": bool(data.device.material.identify)}
                                | ({"steps": steps} if steps else {})
-                               | ({"chain": "reduced"} if reduced_chain and est.moving_contact else {})))
+                               | ({"chain": "reduced"} if engine == "reduced" and est.moving_contact else {})))
     if checkpoint_path(out_dir, rig).exists():  # one of other data or options fails now, not after the staged fit
         idf.check_checkpoint(checkpoint_path(out_dir, rig), data, opts, key)
-    reg, mp, info = idf.staged_calibration(est, data, key, stride)
-    res = {**info, "device": data.device.id, "dofs": int(est.model.static.n_free), "joint_chain": opts.chain,
+    # trained at the device file's material (it serves every E and scale), so that it does not
+    # depend on the data; kept under its fingerprint in the output folder: a resumed or
+    # repeated run reads it back
+    red = (ch.reduced_chain(est, ch.model_params(data.device.material.E), progress=True, cache=out_dir / "cache")
+           if reduced or engine == "reduced" else None)
+    on = red if engine == "reduced" else None  # the chain the fits and scores run on
+    reg, mp, info = idf.staged_calibration(est, data, key, stride, red=on)
+    res = {**info, "device": data.device.id, "dofs": int(est.model.static.n_free), "chain": engine,
+           "joint_chain": opts.chain,
            "joint_chain_frames": int(len(idf.chain_frames(data, opts.n_chain_reduced if opts.chain == "reduced"
                                                            else opts.n_chain)))}
-    staged = {"E": float(np.exp(mp.log_E)), "scale": float(np.exp(mp.log_scale)),
-              "score": score(est, mp, reg, data, stride, with_camera=True)}
-    # kept under its fingerprint in the output folder: a resumed or repeated run reads it back
-    red = (ch.reduced_chain(est, mp, progress=True, cache=out_dir / "cache")
-           if reduced or opts.chain == "reduced" else None)
-    if reduced:
-        staged["score_reduced"] = score_reduced(est, red, mp, reg, data, staged["score"])
+    if red is not None:
         res["reduced_train_s"] = red.train_s
+        res["reduced_modes"] = int(next(iter(red.problems.values()))[0].V.shape[1])
+    staged = {"E": float(np.exp(mp.log_E)), "scale": float(np.exp(mp.log_scale)),
+              "score": score(est, mp, reg, data, stride, with_camera=True, red=on)}
+    compare = reduced and engine == "full"  # every test frame on the reduced chain beside the full chain's
+    if compare:
+        staged["score_reduced"] = score_reduced(est, red, mp, reg, data, staged["score"])
     theta, hist = idf.joint_fit({"model": mp, "regressor": reg}, est, data, opts, key,
                                 checkpoint=checkpoint_path(out_dir, rig), red=red if opts.chain == "reduced" else None)
     mpj = theta["model"]
     idf.save_calibration(out_dir / f"calibration_{rig}.npz", data.device, theta["regressor"], mpj)  # for deployment
     joint = {"E": float(np.exp(mpj.log_E)), "scale": float(np.exp(mpj.log_scale)), "history": hist,
-             "score": score(est, mpj, theta["regressor"], data, stride, with_camera=True)}
-    if reduced:
+             "score": score(est, mpj, theta["regressor"], data, stride, with_camera=True, red=on)}
+    if compare:
         joint["score_reduced"] = score_reduced(est, red, mpj, theta["regressor"], data, joint["score"])
     e_none = None
     if "E" in data.device.material.identify:  # E on the no-effect recording: the apparent modulus' share
-        e_none = idf.fit_E_sweeps(est, idf.prepare(data_dir / f"{rig}_none"), data.device.material.E)["E"]
+        e_none = idf.fit_E_sweeps(est, idf.prepare(data_dir / f"{rig}_none"), data.device.material.E, red=on)["E"]
     return res, staged, joint, e_none
 
 
@@ -206,10 +264,10 @@ def main(argv=None):
     ap.add_argument("--stride", type=int, default=8, help="score every n-th test frame (30 Hz / 8 = 3.75 Hz)")
     ap.add_argument("--steps", type=int, default=None, help="joint optimisation steps per rig (default: JOINT_OPTIONS)")
     ap.add_argument("--reduced", action="store_true",
-                    help="also score every test frame on the batched reduced chain (trains it: +2.5 min)")
-    ap.add_argument("--reduced-chain", action="store_true",
-                    help="the finger's joint chain term on the batched reduced chain (120 frames) instead of the "
-                         "full model's 16")
+                    help="a rig on the full chain: also score every test frame on the batched reduced chain")
+    ap.add_argument("--chain", choices=("auto", "full", "reduced"), default="auto",
+                    help="the chain every rig is calibrated and scored on (auto: the reduced chain for an estimator "
+                         f"mesh above {REDUCED_ABOVE_DOFS} DOFs, else the full one)")
     ap.add_argument("--seed", type=int, default=0, help="PRNG seed of the regressors' training and the joint minibatches")
     args = ap.parse_args(argv)
     jax.config.update("jax_enable_x64", True)
@@ -225,7 +283,7 @@ def main(argv=None):
     rig_results, e_none = {}, None
     for rig in ("strip", "finger"):
         res, staged, joint, e = run_rig(rig, args.data, args.out, args.stride, args.steps, key, args.reduced,
-                                        args.reduced_chain)
+                                        args.chain)
         rig_results[rig] = {"fit": res, "staged": staged, "joint": joint}
         e_none = e if e is not None else e_none
     # ---- scoring step: the only place that opens a truth file
@@ -247,18 +305,16 @@ def main(argv=None):
             "force_err_camera_pct": fs["force_err_camera_pct"],
             "finger_E_identified_pa": rig_results["finger"][label]["E"],
             "scale_factor": rig_results["finger"][label]["scale"],
+            "force_err_sensor_pct_of_push_peak": fs["force_err_sensor_pct_of_push_peak"],
+            "force_err_camera_pct_of_push_peak": fs["force_err_camera_pct_of_push_peak"],
         }
-        if "score_reduced" in rig_results["strip"][label]:
-            sr, fr = rig_results["strip"][label]["score_reduced"], rig_results["finger"][label]["score_reduced"]
-            summary[label]["reduced_chain_every_test_frame"] = {
-                "strip_frames": sr["frames"], "strip_converged": sr["converged"],
-                "strip_last_covered_pct": sr["position_err_pct"][7], "strip_tip_pct": sr["position_err_pct"][-1],
-                "finger_frames": fr["frames"], "finger_converged": fr["converged"],
-                "finger_tip_pct": fr["position_err_pct"][-1], "force_err_sensor_pct": fr["force_err_sensor_pct"],
-                "vs_full_markers_max_pct_of_length": {"strip": sr["vs_full_markers_max_pct_of_length"],
-                                                      "finger": fr["vs_full_markers_max_pct_of_length"]},
-                "vs_full_force_max_pct_of_5N": fr["vs_full_force_max_pct_of_5N"],
-                "wall_s": {"strip": sr["wall_s"], "finger": fr["wall_s"]}}
+        for rig in ("strip", "finger"):  # --reduced: every test frame on the reduced chain (a rig on the full one)
+            r = rig_results[rig][label].get("score_reduced")
+            if r is not None:
+                summary[label].setdefault("reduced_chain_every_test_frame", {})[rig] = {
+                    k: r[k] for k in ("frames", "converged", "wall_s", "vs_full_markers_max_pct_of_length",
+                                      "force_err_sensor_pct", "vs_full_force_max_pct_of_5N") if k in r} | {
+                    "tip_pct": r["position_err_pct"][-1]}
     summary.update({
         "finger_E_truth_pa": truth["small_strain_modulus_pa"],
         "finger_E_no_effect_recording_pa": e_none, "finger_E_truth_no_effect_pa": truth_none["small_strain_modulus_pa"],
@@ -270,6 +326,7 @@ def main(argv=None):
         # chain frames left out of the joint loss (estimate not CONVERGED), summed over steps
         "joint_chain_frames_failed": {r: sum(s["chain_failed"] for s in rig_results[r]["joint"]["history"]["steps"])
                                       for r in ("strip", "finger")},
+        "chain": {r: rig_results[r]["fit"]["chain"] for r in ("strip", "finger")},
         "joint_chain": {r: f"{rig_results[r]['fit']['joint_chain']}, {rig_results[r]['fit']['joint_chain_frames']} frames"
                         for r in ("strip", "finger")},
         "seed": args.seed,

@@ -1,7 +1,9 @@
 """The reduced chain of calibration (`chain.reduced_chain`, `estimate_frames_reduced`): the same
 estimates as the full chain within the reduced model's error, per frame, at another material
-than it was trained at; frames at a contact point it has no problem for are refused; and the
+than it was trained at, and the same forward markers (with the implicit d/d log E); frames at a contact point it has no problem for are refused; and the
 seed-spread statistics of experiments.seed_spread."""
+import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -40,6 +42,21 @@ def test_reduced_chain_matches_the_full_chain(small_finger, small_finger_dev, tm
     assert np.abs(F_full - forces).max() < 1e-3  # and the full chain recovers the truth
     with pytest.raises(ValueError, match="no reduced problem for the contact point of 1 frame"):
         ch.estimate_frames_reduced(est, red, mp, np.array(targets[:1]), pressures[:1], np.array([0.03]))
+    # the forward model at a pressure (the E fit's): the full one's markers, and d/d log E by
+    # the implicit derivative equal to central differences of the reduced forward model
+    for p in (8e3, 18e3):
+        m_r, res = ch.forward_markers(est, mp, p, red=red)
+        m_f, _ = ch.forward_markers(est, mp, p)
+        assert bool(res.converged) and np.abs(np.asarray(m_r) - np.asarray(m_f)).max() < 1e-3 * 0.04
+    fwd = lambda le: ch.forward_markers(est, ch.ModelParams(le, mp.log_scale), 15e3, red=red)[0]
+    _, dm = jax.jvp(fwd, (mp.log_E,), (jnp.asarray(1.0),))
+    h = 1e-5
+    fd = (fwd(mp.log_E + h) - fwd(mp.log_E - h)) / (2 * h)
+    assert np.abs(np.asarray(dm)).max() > 1e-4  # the markers move with E: a real derivative
+    np.testing.assert_allclose(np.asarray(dm), np.asarray(fd), rtol=1e-5, atol=1e-9)
+    # one chain call for both engines: red given runs the reduced one
+    F_again = ch.estimate_frames(est, mp, np.array(targets), pressures, pad_x, red=red)[0]
+    np.testing.assert_array_equal(F_again, F_red)
 
 
 def test_seed_spread_statistics():

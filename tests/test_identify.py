@@ -228,3 +228,20 @@ def test_reduced_chain_loss_gradient_matches_finite_differences_and_the_full_cha
     rms = lambda t, name: float(jnp.sqrt(t[name]))
     assert abs(rms(reduced, "chain_markers") - rms(full, "chain_markers")) <= 0.1
     assert abs(rms(reduced, "chain_force") - rms(full, "chain_force")) * idf.FORCE_SCALE <= 0.005 * 5.0
+
+
+def test_force_error_relative_to_each_push_peak():
+    from experiments import joint_identification as ji
+
+    # two pushes (peaks 5 N and 1 N) with a rest frame and an out-of-contact NaN between them
+    force = np.array([0.0, 2.0, 5.0, 3.0, 0.0, np.nan, 0.5, 1.0, 0.2, 0.0])
+    peaks = ji.push_peaks(force)
+    np.testing.assert_array_equal(peaks, [np.nan, 5, 5, 5, np.nan, np.nan, 1, 1, 1, np.nan])
+    idx = np.array([2, 3, 7, 8, 9])  # scored frames: the peaks come from every frame, not these
+    F_hat = force[idx] + np.array([0.5, -0.3, 0.1, 0.05, 9.0])  # the last is out of contact: not scored
+    status = np.zeros(5, int)
+    err, listed = ji.force_err_of_push_peak(F_hat, status, force, idx)
+    assert err == pytest.approx(np.mean([10.0, 6.0, 10.0, 5.0]))
+    assert listed == [1.0, 5.0]
+    status[3] = 1  # a failed frame counts as 100 %, never dropped
+    assert ji.force_err_of_push_peak(F_hat, status, force, idx)[0] == pytest.approx(np.mean([10.0, 6.0, 10.0, 100.0]))

@@ -256,14 +256,17 @@ def test_tracker_on_the_rendered_clip(rig):
     assert np.max(np.linalg.norm(xz - np.array(truth["in_plane_xz_m"]), axis=-1)) < 0.2e-3
 
 
-@pytest.mark.parametrize("rig", ["strip", "finger"])
-def test_the_twin_is_not_the_estimator(rig):
+@pytest.mark.parametrize("body", ["strip", "finger_bellows"])
+def test_the_twin_is_not_the_estimator(body):
     """With every effect off, the estimator's own model given the twin's true loads (and its true
-    modulus) misses the twin's tip by >= 1 % of the length at the protocols' largest load."""
+    modulus) misses the twin's tip at the protocols' largest load by more than the signal the
+    lab asks of a pressure sweep (20x the tracker's noise): a model-form gap the diagnosis can see,
+    and no inverse crime."""
+    from experiments.finger_design import USABLE_SWEEP
     from experiments.lab import fidelity
 
-    out = fidelity.twin_vs_estimator(rig)
-    assert out["tip_gap_pct_of_length_truth_E"] >= 1.0, out
+    out = fidelity.twin_vs_estimator(body)
+    assert out["tip_gap_m_truth_E"] > USABLE_SWEEP, out
 
 
 # ------------------------------------------------------------------ the bellows finger on the finger rig
@@ -287,8 +290,8 @@ def test_bellows_protocols_push_the_papers_range():
     far = loads["val"].force.max(0)[np.argmax(loads["val"].x)]
     assert far > 0.12 / 0.080  # beyond the box finger's cap at 80 mm
     assert loads["train"].force.max() > 4.0
-    box = lc.make_config("finger", (), seed=0)
-    assert box.body == "finger"  # the rig's default body until its bundle is re-recorded
+    assert lc.make_config("finger", (), seed=0).body == "finger_bellows"  # the rig's default body
+    box = lc.make_config("finger", (), seed=0, body="finger")
     h = recorder.session_loads(box, "val", 2)
     assert np.all(h.force.max(0) <= np.minimum(5.0, 0.12 / h.x) + 1e-12)
 

@@ -73,7 +73,8 @@ def twin_vs_estimator(body: str) -> dict:
         if not bool(r.converged):
             raise RuntimeError(f"estimator {body}: the largest load did not converge")
         tip = np.asarray(effector_positions(model, full_displacement(model, r.u), "tip"))[0]
-        out[f"tip_gap_pct_of_length_{label}"] = float(100 * np.linalg.norm(tip - tip_twin) / length)
+        out[f"tip_gap_m_{label}"] = float(np.linalg.norm(tip - tip_twin))
+        out[f"tip_gap_pct_of_length_{label}"] = 100 * out[f"tip_gap_m_{label}"] / length
     return out
 
 

@@ -106,8 +106,9 @@ class TwinTruth:
 
 TRUTH_DEFAULTS = {"strip": dict(E=40e6, density=1200.0), "finger": dict(E=1.20e6, density=1100.0)}
 # each rig's bodies, by the id of the shipped device the estimator uses for it (the first is
-# the rig's default); the bellows finger replaces the box one once its bundle is recorded
-BODIES = {"strip": ("strip",), "finger": ("finger", "finger_bellows")}
+# the rig's default: the bellows finger, whose bundle datasets/ holds; the box finger stays
+# recordable for comparison)
+BODIES = {"strip": ("strip",), "finger": ("finger_bellows", "finger")}
 # the twin's own mesh per body: finer than the estimator's (meshes/*.toml), not nested in it --
 # the bellows' 4 mm cells (55,953 DOFs) against the estimator's 5 mm (39,663): 3.5 mm (88,959)
 # costs 7 s a keyframe against 3.9 s, which would put the finger bundle at ~3.5 h instead of
