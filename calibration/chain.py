@@ -192,19 +192,14 @@ def chain_frame(est: Estimator, mp: ModelParams, target, pressure, pad_x, previo
 
 REDUCED_SAMPLES_PER_POINT = 12  # finger: full-order training solves per contact point
 REDUCED_PREDICTORS = 128        # batched estimator's predictors per inverse problem
-# finger: the basis' projection and ECSW's force-fit tolerances. At the deployment
-# estimator's (1e-4, 1e-4; one contact point: 28 modes, 368 points) the four points' snapshots
-# need 69 modes and 897 points, 15x the arithmetic a Newton step; the reduced chain's distance
-# to the full one is measured in every scoring (experiments.joint_identification)
-POD_TOL, ECSW_TOL = 1e-3, 1e-3
 
 
 @dataclass(frozen=True, eq=False)
 class ReducedChain:
-    """The estimator's reduced models for the batched chain (`fem_jax.batch`): one basis for
-    the rig's whole load space (the finger: the pressure and all four contact points), and per
-    contact point the ReducedModel re-pointed there, holding its predictors, with the one
-    InverseSpec they share -- problems[pad_x or None] = (ReducedModel, InverseSpec)."""
+    """The estimator's reduced models for the batched chain (`fem_jax.batch`): the rig's
+    ReducedModel with its predictors and InverseSpec, per contact point of a device whose contact
+    moves (the finger: one model per point, each on its own basis) -- problems[pad_x or None] =
+    (ReducedModel, InverseSpec)."""
 
     problems: dict
     train_s: float
@@ -214,62 +209,36 @@ def reduced_chain(est: Estimator, mp: ModelParams, progress: bool = False, cache
     """Train the device's reduced chain at the material mp (it serves other E and scale too: the
     body's energy is linear in E, the scale multiplies stiffness and pressure, and the batched
     estimator moves its predictors with them; the constraint layer's penalty is the inexact
-    term). Contact "all" (the strip): the device file's [reduced] box. Contact "one" (the
-    finger): REDUCED_SAMPLES_PER_POINT full-order solves at each contact point (the pressure, if
-    any, and that pad's force uniform in their ranges), so that one basis spans every point's
-    shapes. cache: a directory where each problem is kept under the fingerprint of what it was
-    trained from (`fem_jax.reduced.cached_reduced`; None: train afresh)."""
+    term), at the device file's [reduced] tolerances. Contact "all" (the strip): the device
+    file's [reduced] box. Contact "one" (the finger): per contact point a reduced model of the
+    estimator's model with its pad there (`Estimator.model_for`), trained on
+    REDUCED_SAMPLES_PER_POINT full-order solves (the pressure, if any, and that pad's force
+    uniform in their ranges). One basis for all four points would need 15 modes at 1e-3 and
+    miss the force budget (1.8 % of 5 N on the bellows finger), or many more modes at 1e-4.
+    cache: a directory where each problem is kept under the fingerprint of what it was trained
+    from (`fem_jax.reduced.cached_reduced`; None: train afresh)."""
     import time
     from fem_jax import reduced as rd
 
     t = time.perf_counter()
     params = canonical_params(fem_params(est, mp))
     name = f"chain_{est.device.id}"
+    train = dv.reduced_training(est.device)
     if not est.moving_contact:
         spec = replace(est.spec, qp="jax")
-        opts = dict(dv.reduced_training(est.device), n_predictors=REDUCED_PREDICTORS)
+        opts = dict(train, n_predictors=REDUCED_PREDICTORS)
         rm = rd.cached_reduced(cache, name, est.model, spec, params, opts,
                                lambda: rd.build_reduced(est.model, spec, params, **opts, progress=progress))
         return ReducedChain({None: (rm, spec)}, time.perf_counter() - t)
-    dev, nk = est.device, est.n_known
-    pads = dev.contact_pads
-    spec_all = dv.device_spec(est.model, dev, params, pads=pads, qp="jax")
-    rng = np.random.default_rng(0)
-    n = REDUCED_SAMPLES_PER_POINT
-    lo, hi = np.asarray(spec_all.lower), np.asarray(spec_all.upper)
-    samples = np.zeros((n * len(pads), spec_all.n))
-    for k in range(len(pads)):
-        rows = slice(k * n, (k + 1) * n)
-        samples[rows, :nk] = lo[:nk] + (hi[:nk] - lo[:nk]) * rng.random((n, nk))
-        samples[rows, nk + k] = lo[nk + k] + (hi[nk + k] - lo[nk + k]) * rng.random(n)
-    base = []  # the one basis, trained when a contact point's problem is not in the cache
-
-    def basis():
-        if not base:
-            base.append(rd.build_reduced(est.model, spec_all, params, samples=samples, pod_tol=POD_TOL,
-                                         ecsw_tol=ECSW_TOL, n_predictors=0, progress=progress))
-        return base[0]
-
-    # one inverse problem (the spec's pad) re-pointed per contact point by swapping that pad's
-    # projected load into the spec pad's row, as `Estimator.model_for` does on the full model:
-    # one compilation serves every point
-    spec = dv.device_spec(est.model, dev, params, pads=est.spec.actuators[nk:], qp="jax")
-    names = est.model.static.pad_names
-    j = names.index(spec.actuators[nk])
-    predictors = rd.predictor_samples(spec, REDUCED_PREDICTORS)
-    opts = dict(samples=samples.tolist(), pod_tol=POD_TOL, ecsw_tol=ECSW_TOL, n_predictors=REDUCED_PREDICTORS,
-                all_pads=list(pads))
-
-    def repointed(p):
-        b = basis()
-        return rd.with_predictors(replace(b, pad_r=b.pad_r.at[j].set(b.pad_r[names.index(p)])), spec, params,
-                                  predictors, progress)
-
-    rms = [rd.cached_reduced(cache, f"{name}_{p}", est.model, spec, params, dict(opts, point=p),
-                             lambda p=p: repointed(p)) for p in pads]
-    n = min(rm.snap_q.shape[0] for rm in rms)  # equal table sizes (a sample may not converge): one compilation
-    trim = lambda rm: replace(rm, snap_q=rm.snap_q[:n], snap_lam=rm.snap_lam[:n], snap_dq=rm.snap_dq[:n])
-    return ReducedChain({x: (trim(rm), spec) for x, rm in zip(est.pad_x, rms)}, time.perf_counter() - t)
+    spec = replace(est.spec, qp="jax")
+    opts = train | dict(n_samples=REDUCED_SAMPLES_PER_POINT, n_predictors=REDUCED_PREDICTORS)
+    problems = {}
+    for x, pad in zip(est.pad_x, est.device.contact_pads):
+        model = est.model_for(x)
+        problems[x] = (rd.cached_reduced(cache, f"{name}_{pad}", model, spec, params, opts,
+                                         lambda: rd.build_reduced(model, spec, params, **opts, progress=progress)),
+                       spec)
+    return ReducedChain(problems, time.perf_counter() - t)
 
 
 def contact_groups(est: Estimator, red: ReducedChain, pad_x, n: int) -> list:

@@ -3,6 +3,7 @@
     python -m experiments.bench_estimate [--frames 300] [--qp clarabel] [--devices strip finger]
                                          [--reduced-qp jax] [--no-reduced] [--finger-device finger_bellows]
                                          [--box-samples 16]
+    python -m experiments.bench_estimate --devices finger --finger-device finger_bellows --chain-box-samples 8
 
 Ground truth comes from the forward model on the same mesh: the finger (--finger-device: the
 shipped "finger", "finger_bellows" or a device file) under a pressure ramp (0 -> 1.5/1.8 of its
@@ -40,6 +41,7 @@ import dataclasses
 import json
 import sys
 import time
+from pathlib import Path
 
 import jax
 
@@ -53,6 +55,7 @@ from fem_jax import devices as dv  # noqa: E402
 from fem_jax import parametric as pm  # noqa: E402
 from fem_jax import inverse as inv  # noqa: E402
 from fem_jax.model import Pad  # noqa: E402
+from fem_jax.solver import canonical_params  # noqa: E402
 
 
 def _truth_sequence(model, params_of_frame, frames):
@@ -316,6 +319,31 @@ def bench_strip(frames, qp, reduced_qp=None, batch_frames=1000, chunk=None, devi
     return rows
 
 
+def bench_chain_box(device: str, samples: int, cache: Path | None = None) -> list[dict]:
+    """The calibration chain's reduced models (`calibration.chain.reduced_chain` at the device
+    file's material: one basis for every contact point) against the full model over the
+    estimator's box, per contact point (`reduced.error_over_box`, off the training samples)."""
+    from calibration import chain as ch
+    from fem_jax import reduced as rd
+
+    est = ch.make_estimator(device)
+    mp = ch.model_params(est.device.material.E)
+    red = ch.reduced_chain(est, mp, progress=True, cache=cache)
+    params = canonical_params(ch.fem_params(est, mp))
+    rows = []
+    for x, (rm, spec) in red.problems.items():
+        box = rd.error_over_box(rm, spec, params, samples, progress=True,
+                                full_model=est.model_for(x) if est.moving_contact else None)
+        row = dict(device=est.device.id, solver="reduced chain (calibration)", contact_x_m=x,
+                   modes=int(rm.V.shape[1]), quadrature_points=int(rm.gp_w.shape[0]),
+                   train_s=round(red.train_s, 1), box_samples=samples, box_failed=box["failed"],
+                   box_markers_max_pct_of_length=box["markers_max_pct_of_length"])
+        if est.moving_contact:
+            row["box_force_max_pct_of_5N"] = 100 * box["unknown_max_abs"][spec.actuators[est.n_known]] / 5.0
+        rows.append(row)
+    return rows
+
+
 # each shipped device's benchmark: its own synthetic load sequence (bench_strip, bench_finger)
 SCENARIOS = {"strip": bench_strip, "finger": bench_finger}
 
@@ -336,7 +364,17 @@ def main(argv=None):
                     help="the finger scenario's device: shipped id (finger, finger_bellows) or a device file")
     ap.add_argument("--box-samples", type=int, default=16,
                     help="actuation samples of the reduced model's error over the estimator's box (0: none)")
+    ap.add_argument("--chain-box-samples", type=int, default=0,
+                    help="also the calibration chain's reduced models' error over the box, per contact point, at "
+                         "this many samples each (0: not measured)")
+    ap.add_argument("--chain-cache", type=Path, default=None, help="the chain's reduced models are kept here")
     a = ap.parse_args(argv)
+    if a.chain_box_samples:
+        for device in a.devices:
+            for row in bench_chain_box(a.finger_device if device == "finger" else "strip", a.chain_box_samples,
+                                       a.chain_cache):
+                print(json.dumps(row), flush=True)
+        return 0
     for device in a.devices:
         rows = SCENARIOS[device](a.frames, a.qp, None if a.no_reduced else a.reduced_qp, a.batch_frames, a.chunk,
                                  a.finger_device if device == "finger" else "strip", a.box_samples)

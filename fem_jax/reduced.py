@@ -466,7 +466,7 @@ def estimate_reduced_jit(rm: ReducedModel, spec: est.InverseSpec, params: Params
 
 
 def error_over_box(rm: ReducedModel, spec: est.InverseSpec, params: Params, n: int = 16, seed: int = 7,
-                   fraction: float = 1.0, progress: bool = False) -> dict:
+                   fraction: float = 1.0, progress: bool = False, full_model: Model | None = None) -> dict:
     """The reduced estimator's distance to the full model over the estimator's box: at n
     actuation values uniform in spec's box scaled by `fraction` (seed 7, not the training's 0
     nor the predictors' 1 and on), the full model's equilibrium and readout are the truth; the
@@ -475,9 +475,11 @@ def error_over_box(rm: ReducedModel, spec: est.InverseSpec, params: Params, n: i
     Returns markers_max_pct_of_length (largest marker distance over samples and markers, % of
     the body's length along x), unknown_max_abs (per unknown actuator: largest |estimate -
     true| [Pa or N]), the per-sample figures, and how many full or reduced solves failed (a
-    failed sample is counted, never dropped silently)."""
+    failed sample is counted, never dropped silently). full_model: the full model the reduced
+    one stands for (default rm.full; a reduced model whose pad load was re-pointed stands for
+    the full model re-pointed the same way)."""
     from tqdm import tqdm
-    model = rm.full
+    model = rm.full if full_model is None else full_model
     known = np.array(spec.known)
     length = float(np.ptp(np.asarray(model.nodes)[:, 0]))
     marker_pct, unknown_err, failed = [], [], []
