@@ -241,6 +241,23 @@ def reduced_chain(est: Estimator, mp: ModelParams, progress: bool = False, cache
     return ReducedChain(problems, time.perf_counter() - t)
 
 
+# an estimator with more free DOFs than this calibrates and is scored on the reduced chain
+# (`chain_engine`): the bellows finger's 39,663 take ~5 s a full-order solve, a chain frame several
+REDUCED_ABOVE_DOFS = 10_000
+
+
+def chain_engine(est: Estimator, choice: str = "auto") -> str:
+    """"full" or "reduced": the chain a device is calibrated, scored and diagnosed on. auto: the
+    reduced chain (`reduced_chain`, trained on the estimator's own mesh) when that mesh has more
+    than REDUCED_ABOVE_DOFS free DOFs, where the full chain's frame-by-frame solves are too slow
+    to fit on; below it the full chain, which is then the reference."""
+    if choice not in ("auto", "full", "reduced"):
+        raise ValueError(f"chain: {choice!r} is not one of auto, full, reduced")
+    if choice != "auto":
+        return choice
+    return "reduced" if est.model.static.n_free > REDUCED_ABOVE_DOFS else "full"
+
+
 def contact_groups(est: Estimator, red: ReducedChain, pad_x, n: int) -> list:
     """The frames of each reduced problem: [(its contact point x [m] or None, frame indices)],
     non-empty groups only, covering all n frames (pad_x (n,) [m]: each frame's contact point;

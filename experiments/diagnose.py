@@ -23,15 +23,16 @@ import jax
 import numpy as np
 
 
-def calibrate(est, data, key, out: Path, calibration: Path | None):
+def calibrate(est, data, key, out: Path, calibration: Path | None, red=None):
     """(regressor params, ModelParams, info): from `calibration` (a saved calibration.npz) or the
-    staged calibration of the dataset, saved to out/calibration.npz."""
+    staged calibration of the dataset (on the reduced chain red, if given), saved to
+    out/calibration.npz."""
     from calibration import identify as idf
 
     if calibration is not None:
         reg, mp, _ = idf.load_calibration(calibration, data.device)
         return reg, mp, {"calibration": str(calibration)}
-    reg, mp, info = idf.staged_calibration(est, data, key)
+    reg, mp, info = idf.staged_calibration(est, data, key, red=red)
     idf.save_calibration(out / "calibration.npz", data.device, reg, mp)
     return reg, mp, info
 
@@ -138,9 +139,11 @@ def run(dataset: Path, out: Path, seed: int = 0, calibration: Path | None = None
     data = idf.prepare(dataset, dv.load(device) if device else None)
     est = ch.make_estimator(data.device)
     say(f"{dataset}: {data.rig}, sessions {sorted(data.frames)}; calibrating")
-    reg, mp, info = calibrate(est, data, jax.random.PRNGKey(seed), out, calibration)
     say("reduced chain")
-    red = ch.reduced_chain(est, mp, progress=True, cache=cache)  # kept under its fingerprint
+    # at the device file's material (it serves every E and scale), kept under its fingerprint
+    red = ch.reduced_chain(est, ch.model_params(data.device.material.E), progress=True, cache=cache)
+    reg, mp, info = calibrate(est, data, jax.random.PRNGKey(seed), out, calibration,
+                              red if ch.chain_engine(est) == "reduced" else None)
     ctx = dg.make_context(est, red, reg, mp, data)
     result = dg.diagnose(ctx, progress=say)
     sw = result["weights"]

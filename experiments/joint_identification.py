@@ -141,9 +141,6 @@ def checkpoint_path(out_dir: Path, rig: str) -> Path:
 # steps at lr 0.03 (14 min in all) overfit its 8 frames (selected on 12 frames, worse test
 # force); 3 random frames a step were noise-dominated. 16 fixed frames x 10 steps (21 min on
 # 2 cores) improved every finger test figure.
-# rigs whose estimator has more free DOFs calibrate on the reduced chain (`chain_engine`): the
-# bellows finger's 39,663 take ~5 s a full-order solve, and a chain frame several
-REDUCED_ABOVE_DOFS = 10_000
 JOINT_OPTIONS = {"strip": dict(steps=10, n_select=24),
                  "finger": dict(steps=10, n_chain=16, n_select=16, lr_model=0.02)}
 
@@ -161,23 +158,13 @@ def bench_fem_discretization(device_id: str, dofs: int,
     return row["discretization_err_pct"]
 
 
-def chain_engine(est, choice: str = "auto") -> str:
-    """"full" or "reduced": the chain a rig is calibrated and scored on. auto: the reduced chain
-    (`chain.reduced_chain`, trained on the estimator's own mesh) when that mesh has more than
-    REDUCED_ABOVE_DOFS free DOFs, where the full chain's frame-by-frame solves are too slow to fit
-    on; below it the full chain, which is then the reference."""
-    if choice != "auto":
-        return choice
-    return "reduced" if est.model.static.n_free > REDUCED_ABOVE_DOFS else "full"
-
-
 def run_rig(rig, data_dir, out_dir, stride, steps, key, reduced=False, chain="auto"):
     from calibration import chain as ch
     from calibration import identify as idf
 
     data = idf.prepare(data_dir / f"{rig}_realistic")
     est = ch.make_estimator(data.device)
-    engine = chain_engine(est, chain)
+    engine = ch.chain_engine(est, chain)
     opts = idf.JointOptions(**(JOINT_OPTIONS[rig] | {"fit_model": bool(data.device.material.identify)}
                                | ({"steps": steps} if steps else {})
                                | ({"chain": "reduced"} if engine == "reduced" and est.moving_contact else {})))
@@ -267,7 +254,7 @@ def main(argv=None):
                     help="a rig on the full chain: also score every test frame on the batched reduced chain")
     ap.add_argument("--chain", choices=("auto", "full", "reduced"), default="auto",
                     help="the chain every rig is calibrated and scored on (auto: the reduced chain for an estimator "
-                         f"mesh above {REDUCED_ABOVE_DOFS} DOFs, else the full one)")
+                         "mesh above chain.REDUCED_ABOVE_DOFS, else the full one)")
     ap.add_argument("--seed", type=int, default=0, help="PRNG seed of the regressors' training and the joint minibatches")
     args = ap.parse_args(argv)
     jax.config.update("jax_enable_x64", True)
