@@ -28,35 +28,39 @@ from pathlib import Path
 import jax
 import numpy as np
 
-def push_peaks(force) -> np.ndarray:
-    """Each frame's push peak [N]: the largest measured force (n,) of the run of consecutive
-    frames in contact (> identify.CONTACT_N) it belongs to; NaN out of contact."""
+def push_peaks(force, pad) -> np.ndarray:
+    """Each frame's push peak [N]: the largest measured force (n,) of its push -- the run of
+    consecutive frames nearest the same recorded arm contact (pad (n,), `Frames.pad`, equal and
+    >= 0), so that a force-sensor bias between pushes does not merge them; without arm contacts
+    (pad -1) a run of frames in contact (> identify.CONTACT_N). NaN where a frame is in no push."""
     from calibration import identify as idf
 
-    force = np.asarray(force, float)
-    contact = force > idf.CONTACT_N
-    run = np.cumsum(np.r_[contact[:1], contact[1:] & ~contact[:-1]])  # push number, counted at each start
+    force, pad = np.asarray(force, float), np.asarray(pad)
+    key = np.where(pad >= 0, pad, np.where(force > idf.CONTACT_N, -1, -2))
+    run = np.cumsum(np.r_[True, key[1:] != key[:-1]])
     peaks = np.full(len(force), np.nan)
-    for k in np.unique(run[contact]):
-        members = contact & (run == k)
-        peaks[members] = force[members].max()
+    for k in np.unique(run[key != -2]):
+        members = run == k
+        if np.isfinite(force[members]).any():
+            peaks[members] = np.nanmax(force[members])
     return peaks
 
 
-def force_err_of_push_peak(F_hat, status, force, idx):
+def force_err_of_push_peak(F_hat, status, force, pad, idx):
     """(mean over the frames idx in contact of |F_hat - F| relative to the peak of the push each
-    belongs to [%], the peaks [N]): F_hat (n,) and status (n,) the estimates at idx (n,) of a
-    session whose measured force is force (all its frames: the peak is not sampled); a frame
-    not CONVERGED counts as FAILED_PCT, as in `identify.frame_errors`."""
+    belongs to (`push_peaks`) [%], the peaks [N]): F_hat (n,) and status (n,) the estimates at
+    idx (n,) of a session whose measured force and contact points are force and pad (all its
+    frames: the peak is not sampled); a frame not CONVERGED counts as FAILED_PCT, as in
+    `identify.frame_errors`."""
     from calibration import identify as idf
     from fem_jax.inverse import Status
 
     force = np.asarray(force, float)
-    contact = force[idx] > idf.CONTACT_N
-    peaks = push_peaks(force)[idx][contact]
-    err = np.where(np.asarray(status)[contact] == Status.CONVERGED,
-                   100 * np.abs(np.asarray(F_hat)[contact] - force[idx][contact]) / peaks, idf.FAILED_PCT)
-    return float(err.mean()), sorted({round(float(v), 3) for v in peaks})
+    peaks = push_peaks(force, pad)[idx]
+    scored = (force[idx] > idf.CONTACT_N) & np.isfinite(peaks)
+    err = np.where(np.asarray(status)[scored] == Status.CONVERGED,
+                   100 * np.abs(np.asarray(F_hat)[scored] - force[idx][scored]) / peaks[scored], idf.FAILED_PCT)
+    return float(err.mean()), sorted({round(float(v), 3) for v in peaks[scored]})
 
 
 def score(est, mp, reg, data, stride, with_camera, red=None):
@@ -80,7 +84,7 @@ def score(est, mp, reg, data, stride, with_camera, red=None):
            "markers_est": markers.tolist()}
     if est.moving_contact:
         out["force_err_sensor_pct"] = float(force_pct[contact].mean())
-        out["force_err_sensor_pct_of_push_peak"], out["push_peaks_n"] = force_err_of_push_peak(F_hat, status, f.force, idx)
+        out["force_err_sensor_pct_of_push_peak"], out["push_peaks_n"] = force_err_of_push_peak(F_hat, status, f.force, f.pad, idx)
         out["force_sensor"] = F_hat.tolist()
         out["force_measured"] = F.tolist()
         if with_camera:
@@ -88,7 +92,7 @@ def score(est, mp, reg, data, stride, with_camera, red=None):
                                                   red=red)
             force_cam_pct = idf.frame_errors(est.device, m_cam, f.markers[idx], F_cam, F, st)[1]
             out["force_err_camera_pct"] = float(force_cam_pct[contact].mean())
-            out["force_err_camera_pct_of_push_peak"] = force_err_of_push_peak(F_cam, st, f.force, idx)[0]
+            out["force_err_camera_pct_of_push_peak"] = force_err_of_push_peak(F_cam, st, f.force, f.pad, idx)[0]
             out["converged_camera"] = int(np.sum(st == Status.CONVERGED))
             out["force_camera"] = F_cam.tolist()
     return out
@@ -123,7 +127,7 @@ def score_reduced(est, red, mp, reg, data, full):
     out["vs_full_markers_max_pct_of_length"] = float(100 * d.max() / length) if d.size else None
     if est.moving_contact:
         out["force_err_sensor_pct"] = float(force_pct[contact].mean())
-        out["force_err_sensor_pct_of_push_peak"], out["push_peaks_n"] = force_err_of_push_peak(F_hat, status, f.force, idx)
+        out["force_err_sensor_pct_of_push_peak"], out["push_peaks_n"] = force_err_of_push_peak(F_hat, status, f.force, f.pad, idx)
         df = np.abs(F_hat[common][both] - np.asarray(full["force_sensor"])[both])
         out["vs_full_force_max_pct_of_5N"] = float(100 * df.max() / idf.FORCE_RANGE) if df.size else None
     return out

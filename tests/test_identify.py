@@ -233,15 +233,20 @@ def test_reduced_chain_loss_gradient_matches_finite_differences_and_the_full_cha
 def test_force_error_relative_to_each_push_peak():
     from experiments import joint_identification as ji
 
-    # two pushes (peaks 5 N and 1 N) with a rest frame and an out-of-contact NaN between them
-    force = np.array([0.0, 2.0, 5.0, 3.0, 0.0, np.nan, 0.5, 1.0, 0.2, 0.0])
-    peaks = ji.push_peaks(force)
-    np.testing.assert_array_equal(peaks, [np.nan, 5, 5, 5, np.nan, np.nan, 1, 1, 1, np.nan])
+    # two arm pushes (peaks 5 N and 1 N) on a force sensor reading a 0.1 N bias between them: the
+    # recorded contact points (pad) keep them apart, not the contact threshold
+    force = np.array([0.1, 2.0, 5.0, 3.0, 0.1, np.nan, 0.5, 1.0, 0.2, 0.1])
+    pad = np.array([0, 0, 0, 0, 0, 1, 1, 1, 1, 1])
+    np.testing.assert_array_equal(ji.push_peaks(force, pad), [5, 5, 5, 5, 5, 1, 1, 1, 1, 1])
+    # without arm contacts: runs of frames in contact
+    np.testing.assert_array_equal(ji.push_peaks(force, -np.ones(10, int)),
+                                  [5, 5, 5, 5, 5, np.nan, 1, 1, 1, 1])
     idx = np.array([2, 3, 7, 8, 9])  # scored frames: the peaks come from every frame, not these
-    F_hat = force[idx] + np.array([0.5, -0.3, 0.1, 0.05, 9.0])  # the last is out of contact: not scored
+    F_hat = force[idx] + np.array([0.5, -0.3, 0.1, 0.05, 9.0])
     status = np.zeros(5, int)
-    err, listed = ji.force_err_of_push_peak(F_hat, status, force, idx)
-    assert err == pytest.approx(np.mean([10.0, 6.0, 10.0, 5.0]))
+    err, listed = ji.force_err_of_push_peak(F_hat, status, force, pad, idx)
+    assert err == pytest.approx(np.mean([10.0, 6.0, 10.0, 5.0, 900.0]))
     assert listed == [1.0, 5.0]
     status[3] = 1  # a failed frame counts as 100 %, never dropped
-    assert ji.force_err_of_push_peak(F_hat, status, force, idx)[0] == pytest.approx(np.mean([10.0, 6.0, 10.0, 100.0]))
+    err = ji.force_err_of_push_peak(F_hat, status, force, pad, idx)[0]
+    assert err == pytest.approx(np.mean([10.0, 6.0, 10.0, 100.0, 900.0]))
