@@ -41,13 +41,13 @@ def bundle_table(root: Path) -> str:
     """Markdown table of the datasets under root (from their dataset.json / meta.json only)."""
     from calibration import dataset as ds
 
-    rows = ["| dataset | rig | effects | sessions (duration s) | size |", "|---|---|---|---|---|"]
+    rows = ["| dataset | device | effects | sessions (duration s) | size |", "|---|---|---|---|---|"]
     for d in sorted(p for p in Path(root).iterdir() if (p / "dataset.json").exists()):
         data = ds.load_dataset(d)
         sessions = ", ".join(f"{k} {r.meta['duration_s']:.0f}" for k, r in data.recordings.items())
         effects = data.description.split("effects: ")[-1].split(", seed")[0]
         size = sum(f.stat().st_size for f in d.rglob("*") if f.is_file() and f.name != "truth.json")
-        rows.append(f"| `{d.name}` | {data.rig} | {effects} | {sessions} | {size / 1e3:.0f} kB |")
+        rows.append(f"| `{d.name}` | {data.device} | {effects} | {sessions} | {size / 1e3:.0f} kB |")
     return "\n".join(rows)
 
 
