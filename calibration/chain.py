@@ -224,18 +224,16 @@ def reduced_chain(est: Estimator, mp: ModelParams, progress: bool = False, cache
     params = canonical_params(fem_params(est, mp))
     name = f"chain_{est.device.id}"
     train = dv.reduced_training(est.device)
-    if not est.moving_contact:
-        spec = replace(est.spec, qp="jax")
-        opts = dict(train, n_predictors=REDUCED_PREDICTORS)
-        rm = rd.cached_reduced(cache, name, est.model, spec, params, opts,
-                               lambda: rd.build_reduced(est.model, spec, params, **opts, progress=progress))
-        return ReducedChain({None: (rm, spec)}, time.perf_counter() - t)
     spec = replace(est.spec, qp="jax")
-    opts = train | dict(n_samples=REDUCED_SAMPLES_PER_POINT, n_predictors=REDUCED_PREDICTORS)
+    opts = train | dict(n_predictors=REDUCED_PREDICTORS)
+    if est.moving_contact:
+        opts |= dict(n_samples=REDUCED_SAMPLES_PER_POINT)
+        points = {x: (est.model_for(x), f"{name}_{pad}") for x, pad in zip(est.pad_x, est.device.contact_pads)}
+    else:
+        points = {None: (est.model, name)}
     problems = {}
-    for x, pad in zip(est.pad_x, est.device.contact_pads):
-        model = est.model_for(x)
-        problems[x] = (rd.cached_reduced(cache, f"{name}_{pad}", model, spec, params, opts,
+    for x, (model, key) in points.items():
+        problems[x] = (rd.cached_reduced(cache, key, model, spec, params, opts,
                                          lambda: rd.build_reduced(model, spec, params, **opts, progress=progress)),
                        spec)
     return ReducedChain(problems, time.perf_counter() - t)
