@@ -15,6 +15,9 @@ All three agree to first order at F = I (same small-strain modulus E, Poisson ra
 Other laws plug in as a `MaterialLaw`: any hashable object with a method
 `energy_density(F, E, nu)` (and optionally a closed-form `first_piola(F, E, nu)`; otherwise
 P = d psi / dF by autodiff). The synthetic lab's Yeoh law is one.
+
+`STIFFENING` is the one higher-order term a model adds to its law when the body stiffens at
+large strain (`Params.stiffening`): a Yeoh-type second term of the deviatoric invariant.
 """
 from __future__ import annotations
 
@@ -35,6 +38,26 @@ def check_material(material) -> None:
     elif not callable(getattr(material, "energy_density", None)):
         raise ValueError(f"material {material!r} is neither a name in {MATERIALS} nor an object with "
                          "energy_density(F, E, nu)")
+
+
+class StiffeningTerm:
+    """psi_2 = C10 (I1bar - 3)^2 [J/m^3] with C10 = mu / 2 (the Neo-Hookean's first coefficient) and
+    I1bar = J^(-2/3) tr(F^T F): weighted by Params.stiffening = C20 / C10 [-] it is the second
+    term of a Yeoh law on top of any law here. I1bar - 3 is second order in the strain, so the
+    term is fourth order: the small-strain modulus E stays what it was, and it is linear in E
+    (the reduced chain stays exact in E)."""
+
+    def energy_density(self, F, E, nu):
+        mu, _ = lame(E, nu)
+        J = jnp.linalg.det(F)
+        i1 = jnp.sum(F * F) * J ** (-2.0 / 3.0)
+        return 0.5 * mu * (i1 - 3.0) ** 2
+
+    def __repr__(self):
+        return "STIFFENING"
+
+
+STIFFENING = StiffeningTerm()
 
 
 def lame(E, nu):

@@ -32,7 +32,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from .element import TRI_QUAD_POINTS, TRI_QUAD_WEIGHTS, element_geometry, tet_shape, tri_shape
-from .materials import check_material, energy_density, first_piola, material_tangent, neo_hookean_tangent_terms
+from .materials import (STIFFENING, check_material, energy_density, first_piola, material_tangent,
+                        neo_hookean_tangent_terms)
 from .mesh import SYMMETRY_SETS, Mesh, MeshError, boundary_faces, check_mesh, embed_points, face_centroids_normals
 
 
@@ -42,7 +43,8 @@ class Params(NamedTuple):
     E: Young's modulus [Pa]; nu: Poisson ratio [-]; scale: force/stiffness scale factor [-];
     pressure: chamber pressure [Pa]; forces: (n_pads,) pad force magnitudes along each pad's
     direction [N]; gravity: (3,) gravitational acceleration [m/s^2] (zero = off);
-    density: mass density [kg/m^3].
+    density: mass density [kg/m^3]; stiffening: C20 / C10 [-] of the higher-order term
+    `materials.STIFFENING` added to the body's law (None: absent, and nothing computed).
     """
 
     E: jax.Array
@@ -52,19 +54,30 @@ class Params(NamedTuple):
     forces: jax.Array
     gravity: jax.Array
     density: jax.Array
+    stiffening: jax.Array | None = None
 
 
 def make_params(model: "Model", E, nu, density, scale=1.0, pressure=0.0, forces=None,
-                gravity=(0.0, 0.0, 0.0)) -> Params:
+                gravity=(0.0, 0.0, 0.0), stiffening=None) -> Params:
     """Params in float arrays: E [Pa], nu [-], density [kg/m^3] (no defaults: a material is
     stated, never assumed; devices.device_params takes a device file's), scale [-], pressure
-    [Pa], forces (n_pads,) [N] (default zeros), gravity (3,) [m/s^2]."""
+    [Pa], forces (n_pads,) [N] (default zeros), gravity (3,) [m/s^2], stiffening [-] (default
+    None: the law alone)."""
     n = len(model.static.pad_names)
     forces = jnp.zeros(n) if forces is None else jnp.asarray(forces, dtype=float)
     if forces.shape != (n,):
         raise ValueError(f"forces must have shape ({n},) for pads {model.static.pad_names}, got {forces.shape}")
     f = lambda v: jnp.asarray(v, dtype=float)
-    return Params(f(E), f(nu), f(scale), f(pressure), forces, f(gravity), f(density))
+    return Params(f(E), f(nu), f(scale), f(pressure), forces, f(gravity), f(density),
+                  None if stiffening is None else f(stiffening))
+
+
+def body_laws(material, params: Params) -> tuple:
+    """((law, weight), ...): the strain-energy terms of the body, its law at weight 1 and, when
+    params.stiffening is set, `materials.STIFFENING` at that weight (the scale factor multiplies
+    them all). Decided at trace time, so an absent term costs nothing."""
+    laws = ((material, 1.0),)
+    return laws if params.stiffening is None else laws + ((STIFFENING, params.stiffening),)
 
 
 @dataclass(frozen=True)
@@ -468,9 +481,10 @@ def _energy_without_body(model: Model, u: jax.Array, params: Params) -> jax.Arra
 def strain_energy(model: Model, U: jax.Array, params: Params) -> jax.Array:
     """The body's elastic strain energy [J] at the displacement field U (n_nodes, 3) [m], scale
     factor included (the chamber's and the layer's terms are in `energy`)."""
-    e = jax.vmap(_tet_energy, in_axes=(None, 0, 0, 0, None, None))(
-        model.static.material, U[model.cells], model.dNdX, model.qweights, params.E, params.nu)
-    return params.scale * jnp.sum(e)
+    e = sum(c * jnp.sum(jax.vmap(_tet_energy, in_axes=(None, 0, 0, 0, None, None))(
+        law, U[model.cells], model.dNdX, model.qweights, params.E, params.nu))
+        for law, c in body_laws(model.static.material, params))
+    return params.scale * e
 
 
 def energy(model: Model, u: jax.Array, params: Params) -> jax.Array:
@@ -481,8 +495,9 @@ def energy(model: Model, u: jax.Array, params: Params) -> jax.Array:
 def internal_forces(model: Model, U: jax.Array, params: Params) -> jax.Array:
     """Elastic nodal forces (n_nodes, 3) [N] of the body at nodal displacement U (n_nodes, 3),
     scale factor included; at the clamped nodes they are the negated support reactions."""
-    fe = jax.vmap(_tet_forces, in_axes=(None, 0, 0, 0, None, None))(
-        model.static.material, U[model.cells], model.dNdX, model.qweights, params.E, params.nu)
+    fe = sum(c * jax.vmap(_tet_forces, in_axes=(None, 0, 0, 0, None, None))(
+        law, U[model.cells], model.dNdX, model.qweights, params.E, params.nu)
+        for law, c in body_laws(model.static.material, params))
     return jnp.zeros_like(U).at[model.cells].add(params.scale * fe)
 
 
@@ -503,7 +518,8 @@ def tangent_values(model: Model, u: jax.Array, params: Params) -> jax.Array:
     mat = model.static.material
 
     # the scale factor goes into the quadrature weights: one pass over the element matrices less
-    He = element_stiffness(mat, U[model.cells], model.dNdX, params.scale * model.qweights, params.E, params.nu)
+    He = sum(element_stiffness(law, U[model.cells], model.dNdX, c * params.scale * model.qweights, params.E, params.nu)
+             for law, c in body_laws(mat, params))
     data = jnp.zeros(nnz + 1, u.dtype).at[model.tet_map.ravel()].add(He.ravel())
     if model.chamber.shape[0]:
         x = model.nodes + U

@@ -47,8 +47,8 @@ from . import estimator as est
 from . import inverse as inv
 from . import solver as fsolver
 from .materials import energy_density, first_piola, material_tangent
-from .model import (Model, Params, bar_energy, chamber_volume, dof_indices, effector_positions, embedded_positions,
-                    full_displacement)
+from .model import (Model, Params, bar_energy, body_laws, chamber_volume, dof_indices, effector_positions,
+                    embedded_positions, full_displacement)
 
 
 @dataclass(frozen=True, eq=False)
@@ -176,15 +176,18 @@ def load_energy(rm: ReducedModel, q: jax.Array, params: Params) -> jax.Array:
 
 def reduced_energy(rm: ReducedModel, q: jax.Array, params: Params) -> jax.Array:
     """Pi_r(q) [J] of the reduced coordinates q (r,)."""
-    psi = jax.vmap(energy_density, in_axes=(None, 0, None, None))(
-        rm.full.static.material, _gp_F(rm.gp_B, q), params.E, params.nu)
+    F = _gp_F(rm.gp_B, q)
+    psi = sum(c * jax.vmap(energy_density, in_axes=(None, 0, None, None))(law, F, params.E, params.nu)
+              for law, c in body_laws(rm.full.static.material, params))
     return params.scale * jnp.dot(rm.gp_w, psi) + load_energy(rm, q, params)
 
 
 def reduced_residual(rm: ReducedModel, q: jax.Array, params: Params) -> jax.Array:
     """dPi_r/dq (r,): s sum_g w_g B_g^T P(F_g) (closed-form stress) plus the other terms'
     gradient."""
-    P = jax.vmap(first_piola, in_axes=(None, 0, None, None))(rm.full.static.material, _gp_F(rm.gp_B, q), params.E, params.nu)
+    F = _gp_F(rm.gp_B, q)
+    P = sum(c * jax.vmap(first_piola, in_axes=(None, 0, None, None))(law, F, params.E, params.nu)
+            for law, c in body_laws(rm.full.static.material, params))
     body = rm.gp_B.reshape(-1, q.shape[0]).T @ (rm.gp_w[:, None, None] * P).reshape(-1)
     return params.scale * body + jax.grad(load_energy, argnums=1)(rm, q, params)
 
@@ -199,7 +202,9 @@ def reduced_tangent(rm: ReducedModel, q: jax.Array, params: Params) -> jax.Array
     (9 x 9, `materials.material_tangent`) -- one matrix product over all
     kept quadrature points -- plus the exact chamber-volume and segment Hessians."""
     r = q.shape[0]
-    C = material_tangent(rm.full.static.material, _gp_F(rm.gp_B, q), params.E, params.nu).reshape(-1, 9, 9)
+    F = _gp_F(rm.gp_B, q)
+    C = sum(c * material_tangent(law, F, params.E, params.nu)
+            for law, c in body_laws(rm.full.static.material, params)).reshape(-1, 9, 9)
     B = rm.gp_B.reshape(-1, 9, r)
     CB = sum(C[:, :, j, None] * B[:, None, j, :] for j in range(9)).reshape(-1, r)  # unrolled: 2x XLA's batched dot
     K = params.scale * ((rm.gp_w[:, None, None] * B).reshape(-1, r).T @ CB)

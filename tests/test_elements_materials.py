@@ -6,7 +6,7 @@ import pytest
 
 from fem_jax import MATERIALS, energy_density
 from fem_jax.element import TET10, tet_shape, tri_shape
-from fem_jax.materials import first_piola, polar_rotation
+from fem_jax.materials import STIFFENING, first_piola, polar_rotation
 
 NODE_BARY = np.vstack([np.eye(4), [0.5 * (np.eye(4)[i] + np.eye(4)[j]) for i, j in [(0, 1), (1, 2), (0, 2), (0, 3), (1, 3), (2, 3)]]])
 
@@ -52,6 +52,20 @@ def test_small_strain_limit_is_hooke(material):
     P = np.asarray(first_piola(material, jnp.eye(3) + eps, E, nu))
     mu, lam = E / (2 * (1 + nu)), E * nu / ((1 + nu) * (1 - 2 * nu))
     np.testing.assert_allclose(P, 2 * mu * eps + lam * np.trace(eps) * np.eye(3), rtol=1e-5, atol=1e-8)
+
+
+def test_stiffening_term_is_fourth_order_at_rest_and_grows_with_strain():
+    """STIFFENING leaves the small-strain modulus alone (psi_2 ~ strain^4, so E identified from
+    small strains is unchanged) and is zero for any rotation, but stiffens a large stretch."""
+    E, nu = 1.2e6, 0.45
+    H = jnp.asarray(np.random.default_rng(3).standard_normal((3, 3)))
+    psi = lambda a: float(STIFFENING.energy_density(jnp.eye(3) + a * H, E, nu))
+    assert psi(1e-2) / psi(2e-2) == pytest.approx(1 / 16, rel=0.05)
+    R = polar_rotation(jnp.asarray(_random_F(4, 0.8)))
+    R = R * jnp.sign(jnp.linalg.det(R))   # a proper rotation
+    assert abs(float(STIFFENING.energy_density(R, E, nu))) < 1e-6
+    F = jnp.diag(jnp.array([1.3, 1 / np.sqrt(1.3), 1 / np.sqrt(1.3)]))   # 30 % uniaxial stretch
+    assert float(STIFFENING.energy_density(F, E, nu)) > 1e-3 * float(energy_density("neo_hookean", F, E, nu))
 
 
 def test_polar_rotation_is_orthogonal_and_symmetrises():

@@ -29,11 +29,13 @@ def _all_points(model, rm):
     return rd.assemble_reduced(model, np.asarray(rm.V), np.arange(n), np.ones(n), rm.static)
 
 
-def test_unreduced_projection_equals_full_model(finger_rom):
+@pytest.mark.parametrize("stiffening", [None, 2.0])
+def test_unreduced_projection_equals_full_model(finger_rom, stiffening):
     model, p, _, rm = finger_rom
     full_rm = _all_points(model, rm)
     q = jnp.asarray(np.random.default_rng(0).normal(size=rm.V.shape[1])) * 2e-3
-    pp = p._replace(pressure=jnp.asarray(9e3), forces=jnp.array([2.0]), gravity=jnp.array([0.0, 0.0, -9.81]))
+    pp = p._replace(pressure=jnp.asarray(9e3), forces=jnp.array([2.0]), gravity=jnp.array([0.0, 0.0, -9.81]),
+                    stiffening=None if stiffening is None else jnp.asarray(stiffening))
     u = rm.V @ q
     r_full = rm.V.T @ fj.residual(model, u, pp)
     assert float(jnp.linalg.norm(rd.reduced_residual(full_rm, q, pp) - r_full)) < 1e-10 * float(jnp.linalg.norm(r_full))
@@ -46,9 +48,11 @@ def test_unreduced_projection_equals_full_model(finger_rom):
     assert abs(e(q) - e(0.5 * q)) < 1e-10 * abs(float(fj.energy(model, u, pp)))
 
 
-def test_reduced_tangent_matches_central_differences(finger_rom):
+@pytest.mark.parametrize("stiffening", [None, 2.0])
+def test_reduced_tangent_matches_central_differences(finger_rom, stiffening):
     _, p, _, rm = finger_rom
-    pp = p._replace(pressure=jnp.asarray(9e3), forces=jnp.array([2.0]))
+    pp = p._replace(pressure=jnp.asarray(9e3), forces=jnp.array([2.0]),
+                    stiffening=None if stiffening is None else jnp.asarray(stiffening))
     q = jnp.asarray(np.random.default_rng(1).normal(size=rm.V.shape[1])) * 2e-3
     v = jnp.asarray(np.random.default_rng(2).normal(size=q.shape[0]))
     h = 1e-6 * float(jnp.linalg.norm(q)) / float(jnp.linalg.norm(v))

@@ -23,9 +23,11 @@ def loaded_state():
     return params, res.u
 
 
-@pytest.mark.parametrize("material", ["neo_hookean", "corotational", "linear"])
-def test_tangent_is_jacobian_of_residual(material, loaded_state):
+@pytest.mark.parametrize("material,stiffening", [("neo_hookean", None), ("corotational", None), ("linear", None),
+                                                 ("neo_hookean", 3.0)])
+def test_tangent_is_jacobian_of_residual(material, stiffening, loaded_state):
     params, u = loaded_state
+    params = params._replace(stiffening=None if stiffening is None else np.asarray(stiffening))
     model = dv.device_model(dv.load("finger"), material, max_cell=CELL)
     K = linsolve.csc_matrix(model.static, np.asarray(fj.tangent_values(model, u, params))).toarray()
     J = np.asarray(jax.jacfwd(lambda w: fj.residual(model, w, params))(u))
