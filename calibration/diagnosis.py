@@ -21,9 +21,18 @@ knows of such rigs, not from the synthetic lab. Each has a few parameters whose 
 - measurements: `marker_offsets` (a constant in-plane offset per marker, taken off the camera
   markers, in the regressor's training targets too), `ft_bias_drift` (the force sensor's bias
   and drift per minute), the force and pressure streams' `time_offset`;
-- mechanics: `gravity` (a mount tilt putting g sin(tilt) into the bending plane).
-Effects not modelled here yet (viscoelastic, material_stiffening, clamp_compliance,
-contact_location, wall_thickness, discretisation) are listed as `untested`, never as absent.
+- mechanics: `gravity` (a mount tilt putting g sin(tilt) into the bending plane),
+  `material_stiffening` (the Yeoh-type higher-order term `fem_jax.materials.STIFFENING` at
+  C20 / C10 in the reduced chain's energy: exact in E), `viscoelastic` (where a force is
+  recorded: a Prony series of VISCO_TAUS_S on the load history; with the shape fixed by the
+  sensor's targets, a linear viscoelastic body needs the elastic force F plus g_i (F - F_i),
+  F_i the force low-passed at tau_i, so the recorded force is that of the estimate),
+  `contact_location` (where a force is recorded: the push lands delta further along the body
+  than the pad the estimator loads; for the same shape between the clamp and the contact the
+  base moment is the same, so the force is F x / (x + delta), x the pad's position -- the lever
+  arm's first-order model, the shape beyond the contact left as it is).
+Effects not modelled here yet (UNTESTED; and those a recording lacks the stream for) are
+listed as `untested`, never as absent.
 
 **The regressor re-adapts.** A sensor effect changes the regressor's training inputs too: the
 regressor's output layer is a profile, refitted in closed form (ridge, RIDGE) on the training
@@ -40,6 +49,11 @@ BLOCK_S block, each parameter studentised by its blocks' spread, and the null di
 that of random sign flips of whole blocks (a 20 s session has 10 blocks: too few for a
 chi-square with an estimated variance); a single non-negative parameter is tested one-sided. A candidate passes the screen at p < ALPHA /
 (number tested), Bonferroni.
+
+**Two paths.** Sensor-side effects are tested on the whole chain; a mechanical one (gravity,
+stiffening, viscoelasticity, the force sensor's bias), where a force is recorded, on the
+mechanics path -- the camera's shape as the estimator's target, so the sensor path's error does
+not drown how shape and force go together (`path_of`); each path has its own weights and gap.
 
 **Fit, held-out verdict, forward selection.** A passing candidate is fitted (Gauss-Newton on the
 fit split, with the already named effects and the nuisance) and scored on the held-out split:
@@ -96,8 +110,9 @@ EXPECTED_DIMENSION = {
     "marker_offsets": "load", "gravity": "load", "ft_bias_drift": "force", "clamp_compliance": "body",
     "viscoelastic": "rate", "material_stiffening": "load", "contact_location": "body", "wall_thickness": "pressure",
 }
-UNTESTED = ("viscoelastic", "material_stiffening", "clamp_compliance", "contact_location", "wall_thickness",
-            "discretisation")
+UNTESTED = ("clamp_compliance", "wall_thickness", "discretisation")
+EFFECTS = tuple(EXPECTED_DIMENSION) + ("discretisation",)   # every effect the lab's configs name
+VISCO_TAUS_S = (0.5, 5.0)  # [s] the Prony terms' relaxation times (silicones: a fast and a slow one)
 
 
 class Candidate(NamedTuple):
@@ -107,7 +122,12 @@ class Candidate(NamedTuple):
     model's own form error by acting in the undeformed state too (a model-form error vanishes
     at rest): its screen also projects out, per residual component, a term proportional to
     the body's deflection, so that constants fitted to a load-dependent model error are not
-    credited to it."""
+    credited to it.
+
+    A mechanical effect changes how shape and force go together, and the sensor path's error
+    (regressor -> targets) would drown it: where a force is recorded it is screened, fitted and
+    scored on the mechanics path (the camera's own shape as the target, `evaluate`'s
+    use_camera_targets), as the paper compares camera-based and sensor-based force estimates."""
 
     name: str
     params: tuple
@@ -115,14 +135,18 @@ class Candidate(NamedTuple):
     relevance: tuple
     nonnegative: bool = False
     present_at_rest: bool = False
+    mechanical: bool = False   # acts on the mechanics: tested on the MECHANICS path where a force is recorded
 
 
 def candidates(streams: tuple, n_markers: int) -> tuple[Candidate, ...]:
     """The candidate effects that apply to recordings with these instrument streams (besides
     the camera, the reference: "sensor" and, where recorded, "pressure" and "force"; the finger
-    adds a time offset for each and the force sensor's bias and drift). Relevance: 10 ms (a third of a camera frame); 1 % of a segment's spread for the
-    hysteresis' width and the coupling; relaxation 2 % and drift 0.5 %/min of log R; 0.1 mm a
-    marker axis; 1 deg of tilt; 0.02 N and 0.02 N/min of force bias and drift."""
+    adds a time offset for each, the force sensor's bias and drift, and viscoelasticity, which
+    only a recorded force shows). Relevance: 10 ms (a third of a camera frame); 1 % of a
+    segment's spread for the hysteresis' width and the coupling; relaxation 2 % and drift
+    0.5 %/min of log R; 0.1 mm a marker axis; 1 deg of tilt; C20 / C10 = 0.2 (it adds ~0.6 % to
+    the energy density at 10 % uniaxial strain); 0.02 N and 0.02 N/min of force bias and drift;
+    0.5 mm of contact-point offset; 1 % overstress per Prony term."""
     streams = tuple(s for s in ("sensor", "pressure", "force") if s in streams)
     out = [
         Candidate("sensor_hysteresis", ("width",), ("-",), (0.01,), True),
@@ -131,11 +155,22 @@ def candidates(streams: tuple, n_markers: int) -> tuple[Candidate, ...]:
         Candidate("time_offset", tuple(f"{s}_s" for s in streams), ("s",) * len(streams), (0.01,) * len(streams)),
         Candidate("marker_offsets", tuple(f"m{k}_{a}" for k in range(n_markers) for a in "xz"),
                   ("m",) * 2 * n_markers, (1e-4,) * 2 * n_markers, present_at_rest=True),
-        Candidate("gravity", ("tilt_deg",), ("deg",), (1.0,)),
+        Candidate("gravity", ("tilt_deg",), ("deg",), (1.0,), mechanical=True),
+        Candidate("material_stiffening", ("c20_over_c10",), ("-",), (0.2,), True, mechanical=True),
     ]
     if "force" in streams:
-        out.append(Candidate("ft_bias_drift", ("bias_n", "drift_n_per_min"), ("N", "N/min"), (0.02, 0.02)))
+        out.append(Candidate("ft_bias_drift", ("bias_n", "drift_n_per_min"), ("N", "N/min"), (0.02, 0.02),
+                             mechanical=True))
+        out.append(Candidate("contact_location", ("offset_m",), ("m",), (5e-4,), mechanical=True))
+        out.append(Candidate("viscoelastic", tuple(f"g_{tau:g}s" for tau in VISCO_TAUS_S), ("-",) * len(VISCO_TAUS_S),
+                             (0.01,) * len(VISCO_TAUS_S), True, mechanical=True))
     return tuple(out)
+
+
+def untested(lay) -> list:
+    """The effects this diagnosis cannot test: not modelled, or not in its layout (no stream)."""
+    names = {c.name for c in lay.cands}
+    return [e for e in EFFECTS if e not in names]
 
 
 class Layout(NamedTuple):
@@ -284,12 +319,58 @@ def known_pressure(lay: Layout, phi, s: Session, lo, hi) -> jax.Array:
 
 
 def model_params(est: ch.Estimator, lay: Layout, phi, nuisance):
-    """fem_jax Params for nuisance (log E, log scale) and the mount tilt."""
+    """fem_jax Params for nuisance (log E, log scale), the mount tilt and the stiffening."""
     p = ch.fem_params(est, ch.ModelParams(nuisance[0], nuisance[1]))
     tilt = lay.get(phi, "gravity")
     if tilt.size:
         p = p._replace(gravity=jnp.stack([0.0, 0.0, -GRAVITY * jnp.sin(jnp.deg2rad(tilt[0]))]))
+    stiff = lay.get(phi, "material_stiffening")
+    if stiff.size:
+        p = p._replace(stiffening=stiff[0])
     return p
+
+
+def viscoelastic_force(lay: Layout, phi, t, F) -> jax.Array:
+    """The force (n,) [N] a viscoelastic body needs to hold the shapes whose elastic force is F
+    (n,) [N] at times t (n,) [s]: F + sum_i g_i (F - lowpass_tau_i F) (the Prony series' overstress
+    of a body deforming along one shape family; linear in F, so columns of derivatives pass
+    through it too: give F (n, c))."""
+    g = lay.get(phi, "viscoelastic")
+    if not g.size:
+        return F
+    X = F if F.ndim == 2 else F[:, None]
+    out = X + sum(gi * (X - _lowpass(X, jnp.diff(t), tau)) for gi, tau in zip(g, VISCO_TAUS_S))
+    return out if F.ndim == 2 else out[:, 0]
+
+
+def contact_force(lay: Layout, phi, pad_x, F) -> jax.Array:
+    """The force (n,) [N] (or columns (n, c)) at a contact delta further along the body than the
+    pads at pad_x (n,) [m] that hold the same base moment as F at the pad: F x / (x + delta)."""
+    d = lay.get(phi, "contact_location")
+    if not d.size:
+        return F
+    ratio = pad_x / (pad_x + d[0])
+    return F * (ratio if F.ndim == 1 else ratio[:, None])
+
+
+def force_model(lay: Layout, phi, t, pad_x, F) -> jax.Array:
+    """The force (n,) [N] the force sensor sees for the estimate's elastic force F (n,) or columns
+    of its derivatives (n, c): the contact offset's lever arm, then the viscoelastic overstress
+    (both linear in F)."""
+    return viscoelastic_force(lay, phi, t, contact_force(lay, phi, pad_x, F))
+
+
+def _fill_unconverged(F, ok):
+    """F (n,) or (n, c) with the frames not ok linearly interpolated (per column) from the ok ones:
+    a history filter must not carry a NaN forward (those frames' own residuals are masked out;
+    a derivative filled the same way is the filled value's derivative)."""
+    F = np.asarray(F, float)
+    if ok.all() or not ok.any():
+        return np.nan_to_num(F)
+    i = np.arange(len(F))
+    if F.ndim == 1:
+        return np.interp(i, i[ok], F[ok])
+    return np.stack([np.interp(i, i[ok], F[ok, k]) for k in range(F.shape[1])], 1)
 
 
 # ---------------------------------------------------------------- the chain and its Jacobians
@@ -467,6 +548,11 @@ def evaluate(ctx: Context, phi, nuisance, name: str, jacobian: bool = True, use_
             dout_dp[g_true, :, 2 + j] += col[m_t + len(moving) + i]
     meas_m = np.asarray(cam)
     r_m = (markers - meas_m).reshape(n, -1) / idf.MARKER_SCALE
+    t_rows, pad_rows = s.t[rows], jnp.asarray(s.pad_x[rows])
+    mapped = force and (lay.get(phi, "viscoelastic").size + lay.get(phi, "contact_location").size) > 0
+    if mapped:
+        elastic = jnp.asarray(_fill_unconverged(force_pred, ok))
+        force_pred = np.where(ok, np.asarray(force_model(lay, phi, t_rows, pad_rows, elastic)), np.nan)
     if force:
         F = measured_force(lay, phi, s)[rows]
         r = np.concatenate([r_m, ((force_pred - np.asarray(F)) / idf.FORCE_SCALE)[:, None]], 1)
@@ -478,6 +564,10 @@ def evaluate(ctx: Context, phi, nuisance, name: str, jacobian: bool = True, use_
     if force:
         scale[-1] = 1 / idf.FORCE_SCALE
     J = np.einsum("ndm,nmp->ndp", dout_dt, np.asarray(dtg)) + dout_dp[:, :, 2:]
+    if mapped:  # the force model acts on every derivative of the elastic force, plus its own
+        through = lambda X: np.asarray(force_model(lay, phi, t_rows, pad_rows, jnp.asarray(_fill_unconverged(X, ok))))
+        J[:, -1] = through(J[:, -1]) + np.asarray(jax.jacfwd(lambda p: force_model(lay, p, t_rows, pad_rows, elastic))(phi))
+        dout_dp[:, -1, :2] = through(dout_dp[:, -1, :2])
     dcam = np.asarray(jax.jacfwd(lambda p: camera_markers(lay, p, s)[rows])(phi)).reshape(n, 2 * K, P)
     J[:, :2 * K] -= dcam
     if force:
@@ -626,6 +716,9 @@ def fit(evaluate_fn, phi0, nuisance0, free_cols, nonneg_cols, name: str, mask, f
     return phi, nu, ev
 
 
+CHAIN, MECHANICS = "chain", "mechanics"   # the paths: the whole chain, or the camera's shape as the target
+
+
 @dataclass
 class Finding:
     """One candidate's outcome (see `diagnose`)."""
@@ -637,6 +730,7 @@ class Finding:
     gap_reduction_pct: float | None
     params: dict
     note: str = ""
+    path: str = CHAIN
 
 
 def _param_report(cand: Candidate, values, cov) -> dict:
@@ -658,21 +752,30 @@ def _columns(lay: Layout):
     return cols, nonneg
 
 
-def _base(ctx: Context, fit_split: str, held_out: str):
+def path_of(ctx: Context, cand: Candidate) -> str:
+    """The path a candidate is tested on (Candidate: mechanical effects where a force is recorded)."""
+    return MECHANICS if cand.mechanical and ctx.est.moving_contact and ctx.sessions["val"].force.size else CHAIN
+
+
+def _base(ctx: Context, fit_split: str, held_out: str, path: str = CHAIN):
     """The base model's (phi, nuisance, weights sw, weighted evaluate_fn, fit-split evaluation
-    with Jacobians, held-out evaluation); sw from the base fit-split residual (`weighted`)."""
+    with Jacobians, held-out evaluation) on `path`; sw from the base fit-split residual
+    (`weighted`)."""
     phi, nu = np.zeros(ctx.lay.size), np.asarray(ctx.nuisance0, float)
-    ev_fit = evaluate(ctx, phi, nu, fit_split)
+    camera = path == MECHANICS
+    ev_fit = evaluate(ctx, phi, nu, fit_split, use_camera_targets=camera)
     sw = 1.0 / np.sqrt(np.mean(ev_fit.r[ev_fit.ok] ** 2, axis=0))
-    ev_of = lambda *a, **k: weighted(evaluate(ctx, *a, **k), sw)
+    ev_of = lambda *a, **k: weighted(evaluate(ctx, *a, use_camera_targets=camera, **k), sw)
     return phi, nu, sw, ev_of, weighted(ev_fit, sw), ev_of(phi, nu, held_out, jacobian=False)
 
 
 def reduction_with(ctx: Context, names, fit_split: str = "val", held_out: str = "test") -> tuple[float, np.ndarray]:
-    """(held-out reduction of the weighted gap [-], fitted phi) when the effects `names` are
-    fitted together from the base model -- the validation's "what the true effect would give"."""
+    """(held-out reduction of the weighted gap [-] on the first effect's path, fitted phi) when
+    the effects `names` are fitted together from the base model -- the validation's "what the
+    true effect would give"."""
     cols, nonneg = _columns(ctx.lay)
-    phi, nu, _, ev_of, ev_fit, ev_out = _base(ctx, fit_split, held_out)
+    path = path_of(ctx, next(c for c in ctx.lay.cands if c.name == names[0]))
+    phi, nu, _, ev_of, ev_fit, ev_out = _base(ctx, fit_split, held_out, path)
     free = np.concatenate([cols[n] for n in names])
     phi, nu, _ = fit(ev_of, phi, nu, free, np.intersect1d(free, nonneg), fit_split, ev_fit.ok, bool(ctx.device.material.identify))
     ev_o = ev_of(phi, nu, held_out, jacobian=False)
@@ -682,22 +785,25 @@ def reduction_with(ctx: Context, names, fit_split: str = "val", held_out: str = 
 
 def diagnose(ctx: Context, fit_split: str = "val", held_out: str = "test", progress=None) -> dict:
     """The diagnosis of a calibrated chain: screen every candidate on the fit split, fit and
-    score the passing ones on the held-out split, select forward (module docstring). Returns a
-    dict: ranking (list of {effect, verdict, gap_reduction_pct, params, p_value, statistic}),
-    selected (the present effects' fitted phi), gap_base / gap_final (held-out mean squared
-    residual [-]), frames, untested, and the phi/nuisance of the final model."""
+    score the passing ones on the held-out split, select forward (module docstring), each
+    candidate on its path (`path_of`). Returns a dict: ranking (list of {effect, verdict,
+    gap_reduction_pct, params, p_value, statistic, path}), selected (the present effects),
+    gap_base / gap_final (held-out mean squared residual [-] of the chain path), paths (each
+    path's gap_base, gap_final, weights and frames), frames, untested, and the phi/nuisance of
+    the final model."""
     say = progress or (lambda msg: None)
     lay = ctx.lay
     cols, nonneg = _columns(lay)
     fit_nuisance = bool(ctx.device.material.identify)  # the calibration identified log E, log s
-    say("evaluating the base model")
-    phi, nu, sw, ev_of, ev_fit, ev_out = _base(ctx, fit_split, held_out)
-    mask_fit, mask_out = ev_fit.ok.copy(), ev_out.ok.copy()
     t_fit = np.asarray(ctx.sessions[fit_split].t)[ctx.sessions[fit_split].rows]
-    gap_base = gap = mean_square(ev_out, mask_out)
-    # a model-form error of each residual component proportional to the deflection (weighted as r)
-    defl = _deflection(ctx.sessions[fit_split], ctx.sessions[fit_split].rows)
-    shape_error = defl[:, None, None] * np.diag(sw)[None]
+    on = {c.name: path_of(ctx, c) for c in lay.cands}
+    st = {}   # per path: ev_of, sw, masks, the current fit / held-out evaluations, gaps
+    for path in [CHAIN] + ([MECHANICS] if MECHANICS in on.values() else []):
+        say(f"evaluating the base model ({path} path)")
+        phi, nu, sw, ev_of, ev_fit, ev_out = _base(ctx, fit_split, held_out, path)
+        st[path] = dict(ev_of=ev_of, sw=sw, mask_fit=ev_fit.ok.copy(), mask_out=ev_out.ok.copy(), ev_fit=ev_fit,
+                        ev_out=ev_out, gap_base=mean_square(ev_out, ev_out.ok), gap=mean_square(ev_out, ev_out.ok),
+                        shape_error=_load_proportional(ctx.sessions[fit_split], sw))
     findings: dict[str, Finding] = {}
     selected: list[str] = []
     level = ALPHA / len(lay.cands)
@@ -706,57 +812,81 @@ def diagnose(ctx: Context, fit_split: str = "val", held_out: str = "test", progr
         remaining = [c for c in lay.cands if c.name not in selected and c.name not in tried]
         screens = {}
         for c in remaining:
-            sc = score_test(ev_fit, cols[c.name], t_fit, c.nonnegative, mask_fit,
-                            extra_nuisance=shape_error if c.present_at_rest else None)
+            P = st[on[c.name]]
+            sc = score_test(P["ev_fit"], cols[c.name], t_fit, c.nonnegative, P["mask_fit"],
+                            extra_nuisance=P["shape_error"] if c.present_at_rest else None)
             screens[c.name] = sc
             verdict = "absent" if _inside_relevance(c, sc.phi_hat, sc.cov) else "not_detectable"
             findings[c.name] = Finding(c.name, verdict, sc.p_value, sc.statistic, None,
-                                       _param_report(c, sc.phi_hat, sc.cov), "screened, not fitted")
+                                       _param_report(c, sc.phi_hat, sc.cov), "screened, not fitted", on[c.name])
         passing = sorted((screens[c.name].p_value, c.name) for c in remaining if screens[c.name].p_value < level)
         say(f"screen: {len(passing)} of {len(remaining)} candidates pass at p < {level:.3g}")
         added = False
         for pv, name in passing:
             c = next(c for c in lay.cands if c.name == name)
+            P = st[on[name]]
             free = np.concatenate([cols[n] for n in selected + [name]])
-            say(f"fitting {name} (with {selected or 'nothing else'})")
-            phi_c, nu_c, ev_c = fit(ev_of, phi, nu, free, np.intersect1d(free, nonneg), fit_split, mask_fit,
-                                    fit_nuisance)
-            ev_o = ev_of(phi_c, nu_c, held_out, jacobian=False)
-            m = mask_out & ev_o.ok
-            g_new, g_cur = float(np.mean(ev_o.r[m] ** 2)), float(np.mean(ev_out.r[m] ** 2))
+            say(f"fitting {name} (with {selected or 'nothing else'}) on the {on[name]} path")
+            phi_c, nu_c, ev_c = fit(P["ev_of"], phi, nu, free, np.intersect1d(free, nonneg), fit_split,
+                                    P["mask_fit"], fit_nuisance)
+            ev_o = P["ev_of"](phi_c, nu_c, held_out, jacobian=False)
+            m = P["mask_out"] & ev_o.ok
+            g_new, g_cur = float(np.mean(ev_o.r[m] ** 2)), float(np.mean(P["ev_out"].r[m] ** 2))
             reduction = 1.0 - g_new / g_cur
-            sc_c = score_test(ev_c, cols[name], t_fit, False, mask_fit & ev_c.ok)
+            sc_c = score_test(ev_c, cols[name], t_fit, False, P["mask_fit"] & ev_c.ok)
             # the interval of the fitted value: the sandwich at the fit (its u is ~0 there)
             params = _param_report(c, phi_c[cols[name]], sc_c.cov)
-            lost = int((~ev_o.ok & mask_out).sum())  # frames the extended model no longer estimates
+            lost = int((~ev_o.ok & P["mask_out"]).sum())  # frames the extended model no longer estimates
             se = np.sqrt(np.maximum(np.diag(sc_c.cov), 0.0))
             excludes_null = bool(np.any(np.abs(phi_c[cols[name]]) > 1.96 * se))
-            if reduction >= MIN_REDUCTION and lost <= MAX_LOST * mask_out.sum() and excludes_null:
+            if reduction >= MIN_REDUCTION and lost <= MAX_LOST * P["mask_out"].sum() and excludes_null:
                 findings[name] = Finding(name, "present", pv, screens[name].statistic, 100 * reduction, params,
-                                         f"held-out gap {g_cur:.4g} -> {g_new:.4g} ({lost} frames not estimated)")
+                                         f"held-out gap {g_cur:.4g} -> {g_new:.4g} on the {on[name]} path "
+                                         f"({lost} frames not estimated)", on[name])
                 selected.append(name)
-                phi, nu, ev_fit, ev_out, gap = phi_c, nu_c, ev_c, ev_o, g_new
+                phi, nu = phi_c, nu_c
                 added = True
                 break
             tried.add(name)
             verdict = "absent" if _inside_relevance(c, phi_c[cols[name]], sc_c.cov) else "not_detectable"
             findings[name] = Finding(name, verdict, pv, screens[name].statistic, 100 * reduction, params,
-                                     f"passed the screen; held-out gap {g_cur:.4g} -> {g_new:.4g} (need "
-                                     f"{100 * MIN_REDUCTION:.0f} % less), {lost} frames not estimated, fitted "
-                                     f"interval {'excludes' if excludes_null else 'includes'} zero")
+                                     f"passed the screen; held-out gap {g_cur:.4g} -> {g_new:.4g} on the {on[name]} "
+                                     f"path (need {100 * MIN_REDUCTION:.0f} % less), {lost} frames not estimated, "
+                                     f"fitted interval {'excludes' if excludes_null else 'includes'} zero", on[name])
         if not added:
             break
-        ev_fit = ev_of(phi, nu, fit_split)
+        for P in st.values():  # the named effect is in the model on every path
+            P["ev_fit"] = P["ev_of"](phi, nu, fit_split)
+            P["ev_out"] = P["ev_of"](phi, nu, held_out, jacobian=False)
+            P["gap"] = mean_square(P["ev_out"], P["mask_out"] & P["ev_out"].ok)
     order = {"present": 0, "not_detectable": 1, "absent": 2}
     ranking = sorted(findings.values(), key=lambda f: (order[f.verdict],
                                                        selected.index(f.effect) if f.effect in selected else 0,
                                                        f.p_value))
-    return {"ranking": [dataclasses.asdict(f) for f in ranking], "selected": selected, "weights": sw,
-            "gap_base": gap_base, "gap_final": gap, "frames": {"fit": int(mask_fit.sum()), "held_out": int(mask_out.sum())},
-            "untested": list(UNTESTED), "screen_level": level, "phi": phi, "nuisance": nu}
+    chain = st[CHAIN]
+    return {"ranking": [dataclasses.asdict(f) for f in ranking], "selected": selected, "weights": chain["sw"],
+            "gap_base": chain["gap_base"], "gap_final": chain["gap"],
+            "paths": {k: {"gap_base": P["gap_base"], "gap_final": P["gap"], "weights": np.asarray(P["sw"]).tolist(),
+                          "frames": {"fit": int(P["mask_fit"].sum()), "held_out": int(P["mask_out"].sum())}}
+                      for k, P in st.items()},
+            "frames": {"fit": int(chain["mask_fit"].sum()), "held_out": int(chain["mask_out"].sum())},
+            "untested": untested(lay), "screen_level": level, "phi": phi, "nuisance": nu}
 
 
 # ---------------------------------------------------------------- where
+
+
+def _load_proportional(s: Session, sw) -> np.ndarray:
+    """(n_v, d, d k): per residual component (weighted by sw (d,) as r is), a term proportional
+    to each of the k loads that vanish at rest -- the deflection and, where recorded, the chamber
+    pressure. A model-form error vanishes with its load, a constant offset does not: the screen
+    of a present-at-rest effect projects these out. The pressure column matters where a session
+    never returns to zero pressure (the finger's stay above ~3 kPa): there a pressure-response
+    error of the model is nearly constant and would pass for an offset."""
+    loads = [_deflection(s, s.rows)]
+    if s.pressure.size:
+        loads.append(np.interp(np.asarray(s.t)[s.rows], np.asarray(s.pressure_t), np.asarray(s.pressure)))
+    return np.concatenate([v[:, None, None] * np.diag(sw)[None] for v in loads], -1)
 
 
 def _deflection(s: Session, rows):

@@ -97,15 +97,17 @@ def report_md(result, where_base, meta) -> str:
              f"({100 * (1 - result['gap_final'] / result['gap_base']):.1f} % less) with "
              f"{', '.join(result['selected']) or 'no effect named'}; mean marker error "
              f"{meta['marker_err_mm_base']:.3f} -> {meta['marker_err_mm_final']:.3f} mm.", "",
-             "| effect | verdict | p (score test) | held-out gap reduction | parameters (95 % interval) |",
-             "|---|---|---|---|---|"]
+             *[f"Held-out gap on the {k} path: {v['gap_base']:.4g} -> {v['gap_final']:.4g}." for k, v in
+               result["paths"].items() if k != "chain"], "",
+             "| effect | path | verdict | p (score test) | held-out gap reduction | parameters (95 % interval) |",
+             "|---|---|---|---|---|---|"]
     for f in result["ranking"]:
         params = "; ".join(f"{k} {v['value']:.4g} [{v['ci95'][0]:.3g}, {v['ci95'][1]:.3g}] {v['unit']}"
                            for k, v in list(f["params"].items())[:4])
         if len(f["params"]) > 4:
             params += f"; ... ({len(f['params'])} parameters)"
         red = "" if f["gap_reduction_pct"] is None else f"{f['gap_reduction_pct']:.1f} %"
-        lines.append(f"| {f['effect']} | {f['verdict']} | {f['p_value']:.3g} | {red} | {params} |")
+        lines.append(f"| {f['effect']} | {f['path']} | {f['verdict']} | {f['p_value']:.3g} | {red} | {params} |")
     lines += ["", f"Not modelled yet (never reported absent): {', '.join(result['untested'])}.", "",
               "## Where (held-out, base model): share of the gap [90 % block-bootstrap interval] / share of frames", ""]
     for dim, groups in where_base.items():
@@ -164,9 +166,10 @@ def run(dataset: Path, out: Path, seed: int = 0, calibration: Path | None = None
             **({"force_err_n_base": force_err(base), "force_err_n_final": force_err(final)} if est.moving_contact else {}),
             "wall_s": time.time() - t0}
     doc = {"ranking": [{k: f[k] for k in ("effect", "verdict", "gap_reduction_pct", "params", "p_value", "statistic",
-                                          "note")} for f in result["ranking"]],
+                                          "note", "path")} for f in result["ranking"]],
            "where": {"base": where_base, "with_named_effects": where_final},
            "selected": result["selected"], "gap_base": result["gap_base"], "gap_final": result["gap_final"],
+           "paths": result["paths"],
            "frames": result["frames"], "untested": result["untested"], "screen_level": result["screen_level"],
            "thresholds": {"alpha": dg.ALPHA, "min_reduction": dg.MIN_REDUCTION, "block_s": dg.BLOCK_S},
            "weights": np.asarray(sw).tolist(),

@@ -59,7 +59,7 @@ def test_score_gradient_matches_central_differences(strip_ctx):
     sl = ctx.lay.slices
     phi = np.zeros(ctx.lay.size)
     point = {"sensor_hysteresis": [0.02], "sensor_drift": [0.01, 0.002], "sensor_coupling": [0.01],
-             "time_offset": [0.004], "gravity": [2.0]}
+             "time_offset": [0.004], "gravity": [2.0], "material_stiffening": [0.5]}
     for name, v in point.items():
         phi[sl[name]] = v
     phi[sl["marker_offsets"]] = 2e-5 * np.cos(np.arange(sl["marker_offsets"].stop - sl["marker_offsets"].start))
@@ -68,7 +68,8 @@ def test_score_gradient_matches_central_differences(strip_ctx):
     u = np.einsum("ndp,nd->p", ev.J[ok], ev.r[ok])
     loss = lambda p: 0.5 * np.sum(dg.evaluate(ctx, p, ctx.nuisance0, "val", jacobian=False).r[ok] ** 2)
     cols = [sl["sensor_hysteresis"].start, sl["sensor_drift"].start, sl["sensor_drift"].start + 1,
-            sl["sensor_coupling"].start, sl["time_offset"].start, sl["marker_offsets"].start + 3, sl["gravity"].start]
+            sl["sensor_coupling"].start, sl["time_offset"].start, sl["marker_offsets"].start + 3, sl["gravity"].start,
+            sl["material_stiffening"].start]
     # central differences along two random directions over every kind of parameter at once, each
     # component's step scaled to it: a wrong derivative in any one of them shows in both (unless it
     # cancels against another's for these random signs), at a third of the cost of one per column
@@ -154,4 +155,44 @@ def test_finger_candidates_cover_its_streams():
     assert cands["time_offset"].params == ("sensor_s", "pressure_s", "force_s")
     assert "ft_bias_drift" in cands and "ft_bias_drift" not in {c.name for c in dg.candidates(("sensor", "camera"), 11)}
     assert not set(cands) & set(dg.UNTESTED)
+    strip = {c.name for c in dg.candidates(("sensor", "camera"), 11)}
+    assert "viscoelastic" in cands and "viscoelastic" not in strip      # only a recorded force shows it
+    assert "viscoelastic" in dg.untested(dg.layout(dg.candidates(("sensor", "camera"), 11)))
+    assert set(dg.untested(dg.layout(cands.values()))) == set(dg.UNTESTED)
     assert ch.make_estimator(finger.device).pad_x  # the finger's contact points exist for its chain
+
+
+def test_viscoelastic_force_relaxes_like_a_prony_series():
+    """Held at a constant shape after a step, the force of the Prony extension relaxes from
+    F (1 + sum g_i) towards F with each term's time constant; zero weights give F itself."""
+    lay = dg.layout([c for c in dg.candidates(("sensor", "force"), 1) if c.name == "viscoelastic"])
+    t = jnp.arange(0.0, 30.0, 0.01)
+    F = jnp.where(t >= 1.0, 2.0, 0.0)
+    g = jnp.array([0.3, 0.1])
+    out = np.asarray(dg.viscoelastic_force(lay, g, t, F))
+    np.testing.assert_array_equal(np.asarray(dg.viscoelastic_force(lay, jnp.zeros(2), t, F)), np.asarray(F))
+    after = np.asarray(t) - 1.0
+    expect = 2.0 * (1.0 + sum(gi * np.exp(-after / tau) for gi, tau in zip(g, dg.VISCO_TAUS_S)))
+    late = after > 0.2   # the discrete filter's first steps differ by O(dt / tau)
+    np.testing.assert_allclose(out[late], expect[late], rtol=5e-3)
+    # linear in F: columns of derivatives pass through it as the force does
+    X = jnp.stack([F, 3.0 * F + 1.0], 1)
+    np.testing.assert_allclose(np.asarray(dg.viscoelastic_force(lay, g, t, X))[:, 1],
+                               np.asarray(dg.viscoelastic_force(lay, g, t, 3.0 * F + 1.0)), rtol=1e-12)
+
+
+def test_contact_offset_keeps_the_base_moment():
+    """A push delta further out than the pad needs the force F x / (x + delta) for the same base
+    moment (at every contact point of the frames); no offset is F itself, and the force model
+    passes derivative columns through as it passes the force."""
+    lay = dg.layout([c for c in dg.candidates(("sensor", "force"), 1) if c.name in ("contact_location", "viscoelastic")])
+    x = jnp.array([0.02, 0.02, 0.08, 0.08])
+    F = jnp.array([1.0, 2.0, 1.0, 2.0])
+    phi = jnp.zeros(lay.size).at[lay.slices["contact_location"]].set(0.002)
+    out = np.asarray(dg.contact_force(lay, phi, x, F))
+    np.testing.assert_allclose(out * (np.asarray(x) + 0.002), np.asarray(F * x), rtol=1e-12)
+    assert out[0] / out[2] == pytest.approx((0.08 + 0.002) / 0.08 * 0.02 / (0.02 + 0.002))   # larger near the base
+    np.testing.assert_array_equal(np.asarray(dg.contact_force(lay, jnp.zeros(lay.size), x, F)), np.asarray(F))
+    t = jnp.arange(4) * 0.1
+    cols = np.asarray(dg.force_model(lay, phi, t, x, jnp.stack([F, 2 * F], 1)))
+    np.testing.assert_allclose(cols[:, 1], 2 * np.asarray(dg.force_model(lay, phi, t, x, F)), rtol=1e-12)
