@@ -30,7 +30,10 @@ knows of such rigs, not from the synthetic lab. Each has a few parameters whose 
   `contact_location` (where a force is recorded: the push lands delta further along the body
   than the pad the estimator loads; for the same shape between the clamp and the contact the
   base moment is the same, so the force is F x / (x + delta), x the pad's position -- the lever
-  arm's first-order model, the shape beyond the contact left as it is).
+  arm's first-order model, the shape beyond the contact left as it is), `clamp_compliance`
+  (where a force is recorded: a rotational spring at the clamp turns the whole body by
+  theta = c M about the base point, M the recorded force's moment about the clamp, so the
+  estimator is given the targets turned back by theta and its markers are turned by theta).
 Effects not modelled here yet (UNTESTED; and those a recording lacks the stream for) are
 listed as `untested`, never as absent.
 
@@ -88,7 +91,7 @@ from fem_jax.estimator import Status
 from . import chain as ch
 from . import identify as idf
 from . import regressors as rg
-from .frames import nominal_shape_vector
+from .frames import base_point, nominal_shape_vector
 
 BLOCK_S = 2.0  # [s] correlation blocks of the score's variance and of the bootstrap
 ALPHA = 0.05  # family-wise level of the screen (Bonferroni over the candidates tested)
@@ -110,7 +113,7 @@ EXPECTED_DIMENSION = {
     "marker_offsets": "load", "gravity": "load", "ft_bias_drift": "force", "clamp_compliance": "body",
     "viscoelastic": "rate", "material_stiffening": "load", "contact_location": "body", "wall_thickness": "pressure",
 }
-UNTESTED = ("clamp_compliance", "wall_thickness", "discretisation")
+UNTESTED = ("wall_thickness", "discretisation")
 EFFECTS = tuple(EXPECTED_DIMENSION) + ("discretisation",)   # every effect the lab's configs name
 VISCO_TAUS_S = (0.5, 5.0)  # [s] the Prony terms' relaxation times (silicones: a fast and a slow one)
 
@@ -146,7 +149,8 @@ def candidates(streams: tuple, n_markers: int) -> tuple[Candidate, ...]:
     segment's spread for the hysteresis' width and the coupling; relaxation 2 % and drift
     0.5 %/min of log R; 0.1 mm a marker axis; 1 deg of tilt; C20 / C10 = 0.2 (it adds ~0.6 % to
     the energy density at 10 % uniaxial strain); 0.02 N and 0.02 N/min of force bias and drift;
-    0.5 mm of contact-point offset; 1 % overstress per Prony term."""
+    0.5 mm of contact-point offset; 1 % overstress per Prony term; a clamp compliance of
+    0.003 rad/(N m) (0.1 mm at the tip of an 85 mm body under a 0.4 N m base moment)."""
     streams = tuple(s for s in ("sensor", "pressure", "force") if s in streams)
     out = [
         Candidate("sensor_hysteresis", ("width",), ("-",), (0.01,), True),
@@ -162,6 +166,7 @@ def candidates(streams: tuple, n_markers: int) -> tuple[Candidate, ...]:
         out.append(Candidate("ft_bias_drift", ("bias_n", "drift_n_per_min"), ("N", "N/min"), (0.02, 0.02),
                              mechanical=True))
         out.append(Candidate("contact_location", ("offset_m",), ("m",), (5e-4,), mechanical=True))
+        out.append(Candidate("clamp_compliance", ("rad_per_nm",), ("rad/(N m)",), (3e-3,), True, mechanical=True))
         out.append(Candidate("viscoelastic", tuple(f"g_{tau:g}s" for tau in VISCO_TAUS_S), ("-",) * len(VISCO_TAUS_S),
                              (0.01,) * len(VISCO_TAUS_S), True, mechanical=True))
     return tuple(out)
@@ -360,6 +365,34 @@ def force_model(lay: Layout, phi, t, pad_x, F) -> jax.Array:
     return viscoelastic_force(lay, phi, t, contact_force(lay, phi, pad_x, F))
 
 
+def clamp_rotation(ctx, lay: Layout, phi, s: Session) -> jax.Array:
+    """theta (n,) [rad] of the body about the clamp at every camera frame of session s: the
+    clamp compliance c [rad/(N m)] times the base moment of the recorded force (corrected as
+    `measured_force` corrects it) at the frame's contact point, signed so that theta turns the
+    body the way the push does (positive: +x towards +z)."""
+    c = lay.get(phi, "clamp_compliance")
+    if not c.size:
+        return jnp.zeros_like(s.t)
+    push_z = float(np.mean(np.asarray(ctx.est.model.pad_dirs)[:, 2]))
+    return c[0] * measured_force(lay, phi, s) * jnp.asarray(s.pad_x) * push_z
+
+
+def rotate_about_base(device, pts, theta) -> jax.Array:
+    """Points (n, k, 2) (x, z) [m] turned by theta (n,) [rad] about the device's base point."""
+    b = jnp.asarray(base_point(device))
+    c, sn = jnp.cos(theta)[:, None], jnp.sin(theta)[:, None]
+    x, z = pts[..., 0] - b[0], pts[..., 1] - b[1]
+    return jnp.stack([b[0] + c * x - sn * z, b[1] + sn * x + c * z], -1)
+
+
+def body_targets(device, tg, theta) -> jax.Array:
+    """The shape vector (n, m) measured in the world turned back by theta (n,) into the body's
+    clamped frame: angles less theta, positions turned by -theta about the base point."""
+    if device.readout["kind"] == "angles":
+        return tg - theta[:, None]
+    return rotate_about_base(device, tg.reshape(tg.shape[0], -1, 2), -theta).reshape(tg.shape)
+
+
 def _fill_unconverged(F, ok):
     """F (n,) or (n, c) with the frames not ok linearly interpolated (per column) from the ok ones:
     a history filter must not carry a NaN forward (those frames' own residuals are masked out;
@@ -489,6 +522,15 @@ def evaluate(ctx: Context, phi, nuisance, name: str, jacobian: bool = True, use_
         tg = targets(ctx, phi, name)
         dtg = targets(ctx, phi, name, jacobian=True) if jacobian else None   # (n_v, m, P)
     cam = camera_markers(lay, phi, s)[rows]
+    clamp = lay.get(phi, "clamp_compliance").size > 0
+    if clamp:  # the estimator sees the body in its clamped frame: the targets turned back
+        theta_of = lambda p: clamp_rotation(ctx, lay, p, s)[rows]
+        th = theta_of(phi)
+        tg_w, tg = tg, body_targets(ctx.device, tg, th)
+        if jacobian:
+            dth = jax.jacfwd(theta_of)(phi)                                           # (n, P)
+            lin = lambda a, b: jax.jvp(lambda t_, h_: body_targets(ctx.device, t_, h_), (tg_w, th), (a, b))[1]
+            dtg = jax.vmap(lin, in_axes=(2, 1), out_axes=2)(dtg, dth)
     pressure = ctx.device.has_pressure        # a known, measured actuation
     force = ctx.est.moving_contact            # the chain's contact force against the force sensor
     lo, hi = ctx.device.pressure_range or (0.0, 0.0)
@@ -546,6 +588,9 @@ def evaluate(ctx: Context, phi, nuisance, name: str, jacobian: bool = True, use_
             dout_dp[g_true, :, j] += col[m_t + i]
         for i, j in enumerate(known_dirs):
             dout_dp[g_true, :, 2 + j] += col[m_t + len(moving) + i]
+    if clamp:  # and the camera sees it turned by theta
+        markers_body = jnp.asarray(markers)
+        markers = np.asarray(rotate_about_base(ctx.device, markers_body, th))
     meas_m = np.asarray(cam)
     r_m = (markers - meas_m).reshape(n, -1) / idf.MARKER_SCALE
     t_rows, pad_rows = s.t[rows], jnp.asarray(s.pad_x[rows])
@@ -568,6 +613,17 @@ def evaluate(ctx: Context, phi, nuisance, name: str, jacobian: bool = True, use_
         through = lambda X: np.asarray(force_model(lay, phi, t_rows, pad_rows, jnp.asarray(_fill_unconverged(X, ok))))
         J[:, -1] = through(J[:, -1]) + np.asarray(jax.jacfwd(lambda p: force_model(lay, p, t_rows, pad_rows, elastic))(phi))
         dout_dp[:, -1, :2] = through(dout_dp[:, -1, :2])
+    if clamp:  # d(turned markers) = R(theta) d(markers) + R(theta + pi/2) (markers - base) dtheta
+        c_, s_ = np.cos(np.asarray(th))[:, None, None], np.sin(np.asarray(th))[:, None, None]
+
+        def turn(X):  # vectors (n, 2K, c) as (x, z) pairs, turned by theta
+            V = X.reshape(n, K, 2, -1)
+            return np.stack([c_ * V[:, :, 0] - s_ * V[:, :, 1], s_ * V[:, :, 0] + c_ * V[:, :, 1]], 2).reshape(X.shape)
+
+        dm_dth = np.nan_to_num(np.asarray(rotate_about_base(ctx.device, markers_body, th + np.pi / 2))
+                               - base_point(ctx.device))
+        J[:, :2 * K] = turn(J[:, :2 * K]) + dm_dth.reshape(n, 2 * K, 1) * np.asarray(dth)[:, None, :]
+        dout_dp[:, :2 * K, :2] = turn(dout_dp[:, :2 * K, :2])
     dcam = np.asarray(jax.jacfwd(lambda p: camera_markers(lay, p, s)[rows])(phi)).reshape(n, 2 * K, P)
     J[:, :2 * K] -= dcam
     if force:
