@@ -547,6 +547,12 @@ def evaluate(ctx: Context, phi, nuisance, name: str, jacobian: bool = True, use_
     # tangent directions: each target component, the model parameters that move (the nuisance
     # log E, log s and the tilt), and the pressure's time offset through the known value
     dparams = jax.jacfwd(lambda v: model_params(ctx.est, lay, v[2:], v[:2]))(jnp.concatenate([nuisance, phi]))
+    # the stiffening term at zero weight changes no solution but costs every Newton step its
+    # Hessians: the solves leave it out, and it stays in only where its derivative is asked for
+    stiff = lay.get(phi, "material_stiffening")
+    solve_params = params._replace(stiffening=None) if stiff.size and float(stiff[0]) == 0.0 else params
+    if not jacobian:
+        params, dparams = solve_params, dparams._replace(stiffening=None) if solve_params.stiffening is None else dparams
     moving = [j for j in range(P + 2) if jacobian and
               any(float(jnp.max(jnp.abs(leaf[..., j]))) > 0 for leaf in jax.tree_util.tree_leaves(dparams))]
     dk_all = (np.asarray(jax.jacfwd(lambda p: known_pressure(lay, p, s, lo, hi)[rows])(phi)) if pressure and jacobian
@@ -562,7 +568,7 @@ def evaluate(ctx: Context, phi, nuisance, name: str, jacobian: bool = True, use_
         g = np.concatenate([g_true, np.repeat(g_true[:1], size - len(g_true))])
         keep = slice(0, len(g_true))
         rm, spec = ctx.red.problems[x]
-        res = bt.estimate_batch(rm, spec, params, tg[g], known[g], check=False)
+        res = bt.estimate_batch(rm, spec, solve_params, tg[g], known[g], check=False)
         ok[g_true] = (np.asarray(res.status) == Status.CONVERGED)[keep]
         ng = len(g)
         d_t = np.zeros((D, ng, m_t))

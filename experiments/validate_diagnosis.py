@@ -110,7 +110,9 @@ def score(root: Path, runs: dict, out: Path, contexts: dict, cache: Path) -> dic
                    "named": named, "first_present": named[0] if named else "none",
                    "contribution": contribution, "sigma_none": sigma,
                    "detectable": bool(true not in ("none", "several") and contribution > 3 * sigma),
-                   "candidates_tested": len(doc["ranking"]), "untested": true in dg.UNTESTED}
+                   "candidates_tested": len(doc["ranking"]),
+                   # not modelled, or no stream shows it here (viscoelasticity without a force)
+                   "untested": true not in ("none", "several") and true not in {f["effect"] for f in doc["ranking"]}}
             if true not in ("none", "several"):
                 row["location"] = location(doc, base_none)
                 row["location_expected"] = dg.EXPECTED_DIMENSION.get(true)
@@ -120,7 +122,10 @@ def score(root: Path, runs: dict, out: Path, contexts: dict, cache: Path) -> dic
                     ctx = contexts.get(n) or diagnose.run(runs[n][0], out / n, seed=runs[n][1], cache=cache,
                                                           progress=False)[1]
                     red_true, _ = dg.reduction_with(ctx, [true])
-                    red_named = doc["gap_base"] and 1 - doc["gap_final"] / doc["gap_base"]
+                    # on the path the true effect is tested on (the chain, or the mechanics path)
+                    path = doc.get("paths", {}).get(dg.path_of(ctx, next(c for c in ctx.lay.cands if c.name == true)),
+                                                    {"gap_base": doc["gap_base"], "gap_final": doc["gap_final"]})
+                    red_named = path["gap_base"] and 1 - path["gap_final"] / path["gap_base"]
                     row["shrinkage_ratio"] = float(red_named / red_true) if red_true > 0 else None
             rows.append(row)
             confusion.setdefault(true, {}).setdefault(row["first_present"], 0)

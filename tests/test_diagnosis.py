@@ -59,7 +59,7 @@ def test_score_gradient_matches_central_differences(strip_ctx):
     sl = ctx.lay.slices
     phi = np.zeros(ctx.lay.size)
     point = {"sensor_hysteresis": [0.02], "sensor_drift": [0.01, 0.002], "sensor_coupling": [0.01],
-             "time_offset": [0.004], "gravity": [2.0], "material_stiffening": [0.5]}
+             "time_offset": [0.004], "gravity": [2.0]}   # stiffening: tests/test_diagnosis_finger.py
     for name, v in point.items():
         phi[sl[name]] = v
     phi[sl["marker_offsets"]] = 2e-5 * np.cos(np.arange(sl["marker_offsets"].stop - sl["marker_offsets"].start))
@@ -68,8 +68,7 @@ def test_score_gradient_matches_central_differences(strip_ctx):
     u = np.einsum("ndp,nd->p", ev.J[ok], ev.r[ok])
     loss = lambda p: 0.5 * np.sum(dg.evaluate(ctx, p, ctx.nuisance0, "val", jacobian=False).r[ok] ** 2)
     cols = [sl["sensor_hysteresis"].start, sl["sensor_drift"].start, sl["sensor_drift"].start + 1,
-            sl["sensor_coupling"].start, sl["time_offset"].start, sl["marker_offsets"].start + 3, sl["gravity"].start,
-            sl["material_stiffening"].start]
+            sl["sensor_coupling"].start, sl["time_offset"].start, sl["marker_offsets"].start + 3, sl["gravity"].start]
     # central differences along two random directions over every kind of parameter at once, each
     # component's step scaled to it: a wrong derivative in any one of them shows in both (unless it
     # cancels against another's for these random signs), at a third of the cost of one per column
