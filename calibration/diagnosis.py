@@ -907,6 +907,7 @@ def diagnose(ctx: Context, fit_split: str = "val", held_out: str = "test", progr
                                          f"({lost} frames not estimated)", on[name])
                 selected.append(name)
                 phi, nu = phi_c, nu_c
+                P["ev_fit"], P["ev_out"] = ev_c, ev_o   # its own path's evaluations at the fit: already made
                 added = True
                 break
             tried.add(name)
@@ -917,9 +918,10 @@ def diagnose(ctx: Context, fit_split: str = "val", held_out: str = "test", progr
                                      f"fitted interval {'excludes' if excludes_null else 'includes'} zero", on[name])
         if not added:
             break
-        for P in st.values():  # the named effect is in the model on every path
-            P["ev_fit"] = P["ev_of"](phi, nu, fit_split)
-            P["ev_out"] = P["ev_of"](phi, nu, held_out, jacobian=False)
+        for path, P in st.items():  # the named effect is in the model on every path
+            if path != on[selected[-1]]:
+                P["ev_fit"] = P["ev_of"](phi, nu, fit_split)
+                P["ev_out"] = P["ev_of"](phi, nu, held_out, jacobian=False)
             P["gap"] = mean_square(P["ev_out"], P["mask_out"] & P["ev_out"].ok)
     order = {"present": 0, "not_detectable": 1, "absent": 2}
     ranking = sorted(findings.values(), key=lambda f: (order[f.verdict],
