@@ -13,8 +13,8 @@ every law has an exact, symmetric tangent.
 All three agree to first order at F = I (same small-strain modulus E, Poisson ratio nu).
 
 Other laws plug in as a `MaterialLaw`: any hashable object with a method
-`energy_density(F, E, nu)` (and optionally a closed-form `first_piola(F, E, nu)`; otherwise
-P = d psi / dF by autodiff). The synthetic lab's Yeoh law is one.
+`energy_density(F, E, nu)` (and optionally a closed-form `first_piola(F, E, nu)` and batched
+`material_tangent(F, E, nu)`; otherwise P = d psi / dF and C = dP/dF by autodiff). The synthetic lab's Yeoh law is one.
 
 `STIFFENING` is the one higher-order term a model adds to its law when the body stiffens at
 large strain (`Params.stiffening`): a Yeoh-type second term of the deviatoric invariant.
@@ -49,15 +49,48 @@ class StiffeningTerm:
 
     def energy_density(self, F, E, nu):
         mu, _ = lame(E, nu)
-        J = jnp.linalg.det(F)
-        i1 = jnp.sum(F * F) * J ** (-2.0 / 3.0)
-        return 0.5 * mu * (i1 - 3.0) ** 2
+        return 0.5 * mu * (_i1bar(F) - 3.0) ** 2
+
+    def first_piola(self, F, E, nu):
+        """P = mu (I1bar - 3) A (3, 3) [Pa], A = dI1bar/dF = J^(-2/3) (2 F - 2/3 I1 F^-T)."""
+        mu, _ = lame(E, nu)
+        return mu * (_i1bar(F) - 3.0) * _di1bar(F)
+
+    def material_tangent(self, F, E, nu):
+        """C = dP/dF (g, 3, 3, 3, 3) [Pa] at a batch F (g, 3, 3), in closed form: autodiff of
+        the stress through det and the inverse cost the reduced chain ~25x its base law's
+        tangent. C = mu [A (x) A + (I1bar - 3) dA/dF], with H = F^-T, B = 2 F - 2/3 I1 H and
+        dA_ij/dF_kl = J^(-2/3) [2 d_ik d_jl - 2/3 B_ij H_kl - 4/3 H_ij F_kl + 2/3 I1 H_il H_kj]."""
+        mu, _ = lame(E, nu)
+        H = jax.vmap(lambda X: inv3(X).T)(F)
+        J = jnp.einsum("gi,gi->g", F[:, 0], jnp.cross(F[:, 1], F[:, 2]))
+        i1 = jnp.einsum("gij,gij->g", F, F)
+        c = J ** (-2.0 / 3.0)
+        B = 2.0 * F - (2.0 / 3.0) * i1[:, None, None] * H
+        A = c[:, None, None] * B
+        x = lambda v: v[:, None, None, None, None]
+        dA = x(c) * (2.0 * jnp.eye(9).reshape(1, 3, 3, 3, 3)
+                     - (2.0 / 3.0) * jnp.einsum("gij,gkl->gijkl", B, H)
+                     - (4.0 / 3.0) * jnp.einsum("gij,gkl->gijkl", H, F)
+                     + (2.0 / 3.0) * x(i1) * jnp.einsum("gil,gkj->gijkl", H, H))
+        return mu * (jnp.einsum("gij,gkl->gijkl", A, A) + x(c * i1 - 3.0) * dA)
 
     def __repr__(self):
         return "STIFFENING"
 
 
 STIFFENING = StiffeningTerm()
+
+
+def _i1bar(F):
+    """J^(-2/3) tr(F^T F) [-] of F (3, 3) (J by cofactors: cheap under nested autodiff)."""
+    return jnp.sum(F * F) * jnp.dot(F[0], jnp.cross(F[1], F[2])) ** (-2.0 / 3.0)
+
+
+def _di1bar(F):
+    """dI1bar/dF (3, 3) [-] = J^(-2/3) (2 F - 2/3 I1 F^-T)."""
+    i1 = jnp.sum(F * F)
+    return jnp.dot(F[0], jnp.cross(F[1], F[2])) ** (-2.0 / 3.0) * (2.0 * F - (2.0 / 3.0) * i1 * inv3(F).T)
 
 
 def lame(E, nu):
@@ -151,9 +184,12 @@ def neo_hookean_tangent_terms(F, E, nu):
 
 
 def material_tangent(material, F, E, nu):
-    """C = dP/dF (g, 3, 3, 3, 3) [Pa] at a batch of F (g, 3, 3): closed form for the
-    Neo-Hookean law (C_ijkl = mu d_ik d_jl + (mu - lam ln J) H_il H_kj + lam H_ij H_kl, H = F^-T;
+    """C = dP/dF (g, 3, 3, 3, 3) [Pa] at a batch of F (g, 3, 3): a law's own closed form where it
+    has one (`STIFFENING`'s), closed form for the Neo-Hookean law (C_ijkl = mu d_ik d_jl + (mu - lam ln J) H_il H_kj + lam H_ij H_kl, H = F^-T;
     three times cheaper than autodiff here), forward-mode autodiff of `first_piola` otherwise."""
+    closed = getattr(material, "material_tangent", None)
+    if callable(closed):
+        return closed(F, E, nu)
     if material == "neo_hookean":
         H, a, mu, lam = neo_hookean_tangent_terms(F, E, nu)
         a = a[:, None, None, None, None]

@@ -6,7 +6,7 @@ import pytest
 
 from fem_jax import MATERIALS, energy_density
 from fem_jax.element import TET10, tet_shape, tri_shape
-from fem_jax.materials import STIFFENING, first_piola, polar_rotation
+from fem_jax.materials import STIFFENING, first_piola, material_tangent, polar_rotation
 
 NODE_BARY = np.vstack([np.eye(4), [0.5 * (np.eye(4)[i] + np.eye(4)[j]) for i, j in [(0, 1), (1, 2), (0, 2), (0, 3), (1, 3), (2, 3)]]])
 
@@ -43,6 +43,24 @@ def test_closed_form_stress_is_energy_gradient(material):
     P = first_piola(material, F, 2e6, 0.45)
     P_ad = jax.grad(energy_density, argnums=1)(material, F, 2e6, 0.45)
     np.testing.assert_allclose(P, P_ad, rtol=1e-9, atol=1e-6)
+
+
+def test_stiffening_closed_forms_are_the_energy_derivatives():
+    """STIFFENING's closed-form stress and tangent (what the reduced chain's Newton steps and
+    implicit derivatives use) equal autodiff of its energy at large random strains; the stress
+    also equals central differences of the energy (float64)."""
+    E, nu = 2e6, 0.45
+    F = jnp.asarray(np.stack([_random_F(s, 0.35) for s in range(5)]))
+    psi = lambda f: STIFFENING.energy_density(f, E, nu)
+    P = jax.vmap(lambda f: first_piola(STIFFENING, f, E, nu))(F)
+    np.testing.assert_allclose(P, jax.vmap(jax.grad(psi))(F), rtol=1e-10, atol=1e-9 * float(jnp.abs(P).max()))
+    e = np.zeros((3, 3)); e[1, 2] = 1e-6
+    fd = (psi(F[0] + e) - psi(F[0] - e)) / 2e-6
+    assert float(P[0, 1, 2]) == pytest.approx(float(fd), rel=1e-6)
+    C = material_tangent(STIFFENING, F, E, nu)
+    C_ad = jax.vmap(jax.jacfwd(jax.grad(psi)))(F)
+    np.testing.assert_allclose(C, C_ad, rtol=1e-10, atol=1e-9 * float(jnp.abs(C_ad).max()))
+    np.testing.assert_allclose(C, jnp.einsum("gijkl->gklij", C), atol=1e-9 * float(jnp.abs(C).max()))  # symmetric
 
 
 @pytest.mark.parametrize("material", MATERIALS)
