@@ -159,7 +159,10 @@ def candidates(streams: tuple, n_markers: int) -> tuple[Candidate, ...]:
         Candidate("time_offset", tuple(f"{s}_s" for s in streams), ("s",) * len(streams), (0.01,) * len(streams)),
         Candidate("marker_offsets", tuple(f"m{k}_{a}" for k in range(n_markers) for a in "xz"),
                   ("m",) * 2 * n_markers, (1e-4,) * 2 * n_markers, present_at_rest=True),
-        Candidate("gravity", ("tilt_deg",), ("deg",), (1.0,), mechanical=True),
+        # a mount tilt loads the body at rest too (its weight), a model-form error vanishes with
+        # the load: without that projection the bellows finger's stiffer-than-modelled response
+        # to its never-zero pressure passed for a 17 deg tilt on every no-effect recording
+        Candidate("gravity", ("tilt_deg",), ("deg",), (1.0,), present_at_rest=True, mechanical=True),
         Candidate("material_stiffening", ("c20_over_c10",), ("-",), (0.2,), True, mechanical=True),
     ]
     if "force" in streams:
