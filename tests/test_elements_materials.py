@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from fem_jax import MATERIALS, energy_density
-from fem_jax.element import TET10, tet_shape, tri_shape
+from fem_jax.element import tet_shape, tri_shape
 from fem_jax.materials import STIFFENING, first_piola, material_tangent, polar_rotation
 
 NODE_BARY = np.vstack([np.eye(4), [0.5 * (np.eye(4)[i] + np.eye(4)[j]) for i, j in [(0, 1), (1, 2), (0, 2), (0, 3), (1, 3), (2, 3)]]])
