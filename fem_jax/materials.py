@@ -63,9 +63,8 @@ class StiffeningTerm:
         dA_ij/dF_kl = J^(-2/3) [2 d_ik d_jl - 2/3 B_ij H_kl - 4/3 H_ij F_kl + 2/3 I1 H_il H_kj]."""
         mu, _ = lame(E, nu)
         H = jax.vmap(lambda X: inv3(X).T)(F)
-        J = jnp.einsum("gi,gi->g", F[:, 0], jnp.cross(F[:, 1], F[:, 2]))
         i1 = jnp.einsum("gij,gij->g", F, F)
-        c = J ** (-2.0 / 3.0)
+        c = det3(F) ** (-2.0 / 3.0)
         B = 2.0 * F - (2.0 / 3.0) * i1[:, None, None] * H
         A = c[:, None, None] * B
         x = lambda v: v[:, None, None, None, None]
@@ -82,15 +81,19 @@ class StiffeningTerm:
 STIFFENING = StiffeningTerm()
 
 
+def det3(F):
+    """det F of F (..., 3, 3) by cofactors (cheap under nested autodiff, unlike an LU)."""
+    return jnp.einsum("...i,...i->...", F[..., 0, :], jnp.cross(F[..., 1, :], F[..., 2, :]))
+
+
 def _i1bar(F):
-    """J^(-2/3) tr(F^T F) [-] of F (3, 3) (J by cofactors: cheap under nested autodiff)."""
-    return jnp.sum(F * F) * jnp.dot(F[0], jnp.cross(F[1], F[2])) ** (-2.0 / 3.0)
+    """J^(-2/3) tr(F^T F) [-] of F (3, 3)."""
+    return jnp.sum(F * F) * det3(F) ** (-2.0 / 3.0)
 
 
 def _di1bar(F):
     """dI1bar/dF (3, 3) [-] = J^(-2/3) (2 F - 2/3 I1 F^-T)."""
-    i1 = jnp.sum(F * F)
-    return jnp.dot(F[0], jnp.cross(F[1], F[2])) ** (-2.0 / 3.0) * (2.0 * F - (2.0 / 3.0) * i1 * inv3(F).T)
+    return det3(F) ** (-2.0 / 3.0) * (2.0 * F - (2.0 / 3.0) * jnp.sum(F * F) * inv3(F).T)
 
 
 def lame(E, nu):
@@ -179,7 +182,7 @@ def neo_hookean_tangent_terms(F, E, nu):
     (mu, lam) [Pa]; `material_tangent` and the element stiffness of `model` contract them."""
     mu, lam = lame(E, nu)
     H = jax.vmap(lambda X: inv3(X).T)(F)
-    lnJ = jnp.log(jnp.einsum("gi,gi->g", F[:, 0], jnp.cross(F[:, 1], F[:, 2])))
+    lnJ = jnp.log(det3(F))
     return H, mu - lam * lnJ, mu, lam
 
 
