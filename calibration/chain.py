@@ -216,7 +216,8 @@ def reduced_chain(est: Estimator, mp: ModelParams, progress: bool = False, cache
     uniform in their ranges). One basis for all four points would need 15 modes at 1e-3 and
     miss the force budget (1.8 % of 5 N on the bellows finger), or many more modes at 1e-4.
     cache: a directory where each problem is kept under the fingerprint of what it was trained
-    from (`fem_jax.reduced.cached_reduced`; None: train afresh)."""
+    from (`fem_jax.reduced.cached_reduced`; None: train afresh). Several problems are padded to
+    one shape (`fem_jax.reduced.common_shape`, exact)."""
     import time
     from fem_jax import reduced as rd
 
@@ -231,12 +232,12 @@ def reduced_chain(est: Estimator, mp: ModelParams, progress: bool = False, cache
         points = {x: (est.model_for(x), f"{name}_{pad}") for x, pad in zip(est.pad_x, est.device.contact_pads)}
     else:
         points = {None: (est.model, name)}
-    problems = {}
-    for x, (model, key) in points.items():
-        problems[x] = (rd.cached_reduced(cache, key, model, spec, params, opts,
-                                         lambda: rd.build_reduced(model, spec, params, **opts, progress=progress)),
-                       spec)
-    return ReducedChain(problems, time.perf_counter() - t)
+    rms = [rd.cached_reduced(cache, key, model, spec, params, opts,
+                             lambda: rd.build_reduced(model, spec, params, **opts, progress=progress))
+           for model, key in points.values()]
+    # one shape for all points: every batched function compiles once, not once per point
+    rms = rd.common_shape(rms, params) if len(rms) > 1 else rms
+    return ReducedChain({x: (rm, spec) for x, rm in zip(points, rms)}, time.perf_counter() - t)
 
 
 # an estimator with more free DOFs than this calibrates and is scored on the reduced chain

@@ -435,14 +435,13 @@ class Context:
         return self.est.device
 
 
-def _profile_solution(ctx_reg, device, lay: Layout, phi, train: Session, spread) -> jax.Array:
+def _profile_solution(H, norm, device, lay: Layout, phi, train: Session) -> jax.Array:
     """Ridge solution M(phi) ((n_feat + 1), m) of the regressor's output layer on the training
-    session under phi, in normalised target units (last row: the bias)."""
-    R = readings(lay, phi, train, spread)
-    H = rg.features(ctx_reg, idf.regressor_inputs(device, R))
+    session, from its features H (one row per frame with a window; norm: the regressor's target
+    normalisation) and its camera shapes under phi, in normalised target units (last row: the
+    bias)."""
     H = H[train.rows - (train.t.shape[0] - H.shape[0])]
     Y = nominal_shape_vector(device, camera_markers(lay, phi, train))[train.rows]
-    norm = ctx_reg.norm
     Yn = (Y - norm.y_mean) / norm.y_std
     Ha = jnp.concatenate([H, jnp.ones((H.shape[0], 1))], 1)
     lam = RIDGE * jnp.mean(jnp.sum(H * H, 1))
@@ -450,19 +449,50 @@ def _profile_solution(ctx_reg, device, lay: Layout, phi, train: Session, spread)
     return jnp.linalg.solve(Ha.T @ Ha + jnp.diag(reg), Ha.T @ Yn)
 
 
-@partial(jax.jit, static_argnames=("device", "lay"))
-def _targets(reg, device, lay: Layout, phi, train: Session, s: Session, spread, M0):
-    """Regressor targets (n_v, m) of session s under phi, its output layer profiled (module
-    docstring): W0 + M(phi) - M(0)."""
+def _targets_split(reg, device, lay: Layout, phi_sensor, phi_camera, train: Session, s: Session, spread, M0):
+    """Regressor targets (n_v, m) of session s, its output layer profiled (module docstring):
+    W0 + M(phi) - M(0), with the readings corrected by phi_sensor and the training session's
+    camera shapes by phi_camera (both (P,); the same phi but for the Jacobian's split)."""
     last = rg.output_layer(reg)
-    dM = _profile_solution(reg, device, lay, phi, train, spread) - M0
-    H = rg.features(reg, idf.regressor_inputs(device, readings(lay, phi, s, spread)))
+    H_train = rg.features(reg, idf.regressor_inputs(device, readings(lay, phi_sensor, train, spread)))
+    dM = _profile_solution(H_train, reg.norm, device, lay, phi_camera, train) - M0
+    H = rg.features(reg, idf.regressor_inputs(device, readings(lay, phi_sensor, s, spread)))
     H = H[s.rows - (s.t.shape[0] - H.shape[0])]  # a window ends at its frame: the strip's first 4 have none
     out = H @ (last.w + dM[:-1]) + last.b + dM[-1]
     return reg.norm.y_mean + reg.norm.y_std * out
 
 
-_targets_jacobian = jax.jit(jax.jacfwd(_targets, argnums=3), static_argnames=("device", "lay"))
+@partial(jax.jit, static_argnames=("device", "lay"))
+def _targets(reg, device, lay: Layout, phi, train: Session, s: Session, spread, M0):
+    return _targets_split(reg, device, lay, phi, phi, train, s, spread, M0)
+
+
+# the candidates whose parameters enter the regressor's input (the readings), and those that
+# enter only its profile's training shapes (the camera's markers); the rest leave the targets alone
+READING_EFFECTS = ("sensor_hysteresis", "sensor_drift", "sensor_coupling", "time_offset")
+CAMERA_EFFECTS = ("marker_offsets",)
+
+
+def _columns_of(lay: Layout, names) -> np.ndarray:
+    """The columns of phi that the named candidates' parameters occupy."""
+    sl = lay.slices
+    return np.array([j for n in names if n in sl for j in range(sl[n].start, sl[n].stop)], int)
+
+
+@partial(jax.jit, static_argnames=("device", "lay"))
+def _targets_jacobian(reg, device, lay: Layout, phi, train: Session, s: Session, spread, M0):
+    """d targets / d phi (n_v, m, P), by forward mode over only the columns that enter: the
+    regressor's features carry tangents for the readings' few parameters alone (pushing all P
+    through the CNN made this the chain path's dominant cost), the marker offsets only the
+    ridge profile's training shapes."""
+    rd, cm = _columns_of(lay, READING_EFFECTS), _columns_of(lay, CAMERA_EFFECTS)
+    f = lambda ps, pc: _targets_split(reg, device, lay, ps, pc, train, s, spread, M0)
+    J = jnp.zeros(f(phi, phi).shape + (lay.size,))
+    if rd.size:
+        J = J.at[..., rd].set(jax.jacfwd(lambda v: f(phi.at[rd].set(v), phi))(phi[rd]))
+    if cm.size:
+        J = J.at[..., cm].set(jax.jacfwd(lambda v: f(phi, phi.at[cm].set(v)))(phi[cm]))
+    return J
 
 
 def targets(ctx: Context, phi, name: str, jacobian: bool = False):
@@ -480,7 +510,8 @@ def make_context(est, red, reg, mp: ch.ModelParams, data: idf.RigData, cands=Non
     sessions = {s: session(data, s, 1 if s == "train" else stride) for s in data.frames}
     spread = jnp.asarray(np.log(data.frames["train"].resistance).std(axis=0))
     phi0 = jnp.zeros(lay.size)
-    M0 = _profile_solution(reg, data.device, lay, phi0, sessions["train"], spread)
+    H0 = rg.features(reg, idf.regressor_inputs(data.device, readings(lay, phi0, sessions["train"], spread)))
+    M0 = _profile_solution(H0, reg.norm, data.device, lay, phi0, sessions["train"])
     return Context(est, red, reg, jnp.stack([mp.log_E, mp.log_scale]), sessions, lay, spread, M0)
 
 

@@ -123,30 +123,41 @@ def report_md(result, where_base, meta) -> str:
     return "\n".join(lines) + "\n"
 
 
-def run(dataset: Path, out: Path, seed: int = 0, calibration: Path | None = None, cache: Path | None = None,
-        progress: bool = True, device: Path | None = None):
-    """Diagnose one dataset: (the diagnosis.json dict, also written to out; the
-    calibration.diagnosis Context it ran on). device: the device file the recordings are of
-    (default: the shipped device the dataset names)."""
+def context(dataset: Path, out: Path, seed: int = 0, calibration: Path | None = None, cache: Path | None = None,
+            device: Path | None = None, say=lambda m: None):
+    """(calibration.diagnosis Context, RigData, calibrated ModelParams, calibration info) of one
+    dataset: its recordings loaded, the reduced chain (cached under cache, default out), the
+    calibration (given, or made and saved to out/calibration.npz)."""
     from calibration import chain as ch
     from calibration import diagnosis as dg
     from calibration import identify as idf
     from fem_jax import devices as dv
-    from fem_jax.files import atomic_write, write_json
 
-    t0 = time.time()
-    say = (lambda m: print(f"[diagnose {time.time() - t0:6.1f} s] {m}", flush=True)) if progress else (lambda m: None)
     out.mkdir(parents=True, exist_ok=True)
-    cache = cache or out
     data = idf.prepare(dataset, dv.load(device) if device else None)
     est = ch.make_estimator(data.device)
     say(f"{dataset}: {data.rig}, sessions {sorted(data.frames)}; calibrating")
     say("reduced chain")
     # at the device file's material (it serves every E and scale), kept under its fingerprint
-    red = ch.reduced_chain(est, ch.model_params(data.device.material.E), progress=True, cache=cache)
+    red = ch.reduced_chain(est, ch.model_params(data.device.material.E), progress=True, cache=cache or out)
     reg, mp, info = calibrate(est, data, jax.random.PRNGKey(seed), out, calibration,
                               red if ch.chain_engine(est) == "reduced" else None)
-    ctx = dg.make_context(est, red, reg, mp, data)
+    return dg.make_context(est, red, reg, mp, data), data, mp, info
+
+
+def run(dataset: Path, out: Path, seed: int = 0, calibration: Path | None = None, cache: Path | None = None,
+        progress: bool = True, device: Path | None = None):
+    """Diagnose one dataset: (the diagnosis.json dict, also written to out; the
+    calibration.diagnosis Context it ran on). device: the device file the recordings are of
+    (default: the shipped device the dataset names)."""
+    from calibration import diagnosis as dg
+    from calibration import identify as idf
+    from fem_jax.files import atomic_write, write_json
+
+    t0 = time.time()
+    say = (lambda m: print(f"[diagnose {time.time() - t0:6.1f} s] {m}", flush=True)) if progress else (lambda m: None)
+    ctx, data, mp, info = context(dataset, out, seed, calibration, cache, device, say)
+    est = ctx.est
     result = dg.diagnose(ctx, progress=say)
     sw = result["weights"]
     say("where: slices of the held-out gap")

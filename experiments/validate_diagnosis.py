@@ -2,11 +2,16 @@
 against the lab's truth (a benchmark; run it in the background).
 
     python -m experiments.validate_diagnosis [--rigs strip finger] [--out results/validate_diagnosis]
-                                             [--reg-seeds 3]
+                                             [--reg-seeds 3] [--extras] [--cache DIR]
 
+Step 0 (--extras): the recordings the bundle lacks, made with the lab into OUT/recordings/ (kept and
+reused; `extra_plan`, fixed before any run): the no-effect condition at lab seeds 1-4, every effect
+at twice its realistic magnitude (`doubled`), a pair of effects at twice theirs, and a 5-minute
+recording with sensor drift on.
 Step 1 (blind): `experiments.diagnose.run` on each bundled recording of the rigs (datasets/<rig>_*,
-the tracker's clip sets excepted) and on the no-effect recording with --reg-seeds regressor training
-seeds; each result is kept in OUT/<dataset>[_seed<k>]/ and reused when present (the benchmark resumes).
+the tracker's clip sets excepted), on the extra recordings, and on the no-effect recording with
+--reg-seeds regressor training seeds; each result is kept in OUT/<run>/ and reused when present,
+and a calibration.npz already there is reused (the benchmark resumes).
 Step 2 (scoring, the only step that opens truth.json):
 - detectability, decided here from the truth before the figures: an effect is detectable in its
   recording when its own contribution to the held-out gap (base model's mean marker error [mm],
@@ -60,9 +65,67 @@ def location(doc, none_doc) -> str | None:
     return out
 
 
-def blind_runs(root: Path, rigs, out: Path, reg_seeds: int, cache: Path):
-    """Step 1: the diagnosis on every recording (no truth opened). Returns {run name: (dataset
-    dir, regressor seed)} and keeps each result's directory under out."""
+# the recordings the bundle lacks (step 0), fixed before any run: lab seeds of the no-effect
+# condition; a pair of effects per rig (one on the sensor, one on another stream); sessions of the
+# 5-minute drift recording (a per-minute drift is invisible in the bundle's 20-60 s sessions)
+LAB_SEEDS = (1, 2, 3, 4)
+PAIRS = {"strip": ("marker_offsets", "sensor_hysteresis"), "finger": ("ft_bias_drift", "sensor_hysteresis")}
+DRIFT_SESSIONS = {"strip": {"train": 60.0, "val": 120.0, "test": 120.0},
+                  "finger": {"sweep": 16.0, "train": 40.0, "val": 122.0, "test": 122.0}}
+
+
+def doubled(params: dict) -> dict:
+    """An effect's parameters at twice its magnitude: amplitudes, widths, offsets and angles
+    doubled; time constants kept; a stiffness ("k_*") halved (twice the compliance); a factor
+    ("scale") twice as far from 1; Prony weights doubled at their time constants."""
+    out = {}
+    for name, v in params.items():
+        if name.endswith("tau_s"):
+            out[name] = v
+        elif name.startswith("k_"):
+            out[name] = v / 2
+        elif name == "scale":
+            out[name] = 1 + 2 * (v - 1)
+        elif name == "prony":
+            out[name] = [[2 * g, tau] for g, tau in v]
+        else:
+            out[name] = 2 * v
+    return out
+
+
+def extra_plan(rig: str) -> list:
+    """[(run name, lab config)] of step 0 for one rig (lab seed 0 unless named)."""
+    from experiments.lab import config as lc
+
+    plan = [(f"{rig}_none_lab{k}", lc.make_config(rig, (), k)) for k in LAB_SEEDS]
+    twice = lambda effects: {e: doubled(lc.REALISTIC[e]) for e in effects}
+    plan += [(f"{rig}_{e}_x2", lc.make_config(rig, (e,), 0, overrides=twice([e]))) for e in lc.APPLIES[rig]]
+    plan.append((f"{rig}_pair_x2", lc.make_config(rig, PAIRS[rig], 0, overrides=twice(PAIRS[rig]))))
+    plan.append((f"{rig}_sensor_drift_5min", lc.make_config(rig, ("sensor_drift",), 0, DRIFT_SESSIONS[rig])))
+    # instrument-only effects first: within one process they reuse the no-effect solves
+    return sorted(plan, key=lambda p: any(e in lc.MECHANICAL for e in p[1].effects))
+
+
+def record_extras(rigs, folder: Path) -> list:
+    """Step 0: the extra recordings under folder (those present kept); returns their dirs."""
+    from experiments.lab import recorder
+
+    dirs = []
+    for rig in rigs:
+        for name, cfg in extra_plan(rig):
+            target = folder / name
+            if not (target / "dataset.json").exists():
+                t = time.time()
+                recorder.record(cfg, target, name, progress=False)
+                print(f"recorded {name} ({time.time() - t:.0f} s)", flush=True)
+            dirs.append(target)
+    return dirs
+
+
+def blind_runs(root: Path, rigs, out: Path, reg_seeds: int, cache: Path, extras=()):
+    """Step 1: the diagnosis on every recording (no truth opened): the bundled ones under root and
+    the extra dirs. Returns {run name: (dataset dir, regressor seed)} and keeps each result's
+    directory under out."""
     from experiments import diagnose
 
     runs = {}
@@ -74,13 +137,16 @@ def blind_runs(root: Path, rigs, out: Path, reg_seeds: int, cache: Path):
             if d.name == f"{rig}_none":
                 for k in range(1, reg_seeds):
                     runs[f"{d.name}_seed{k}"] = (d, k)
+    runs.update({d.name: (d, 0) for d in extras})
     contexts = {}
     for i, (name, (d, seed)) in enumerate(runs.items()):
         target = out / name
         if (target / "diagnosis.json").exists():
             continue
         t = time.time()
-        doc, ctx = diagnose.run(d, target, seed=seed, cache=cache, progress=False)
+        saved = target / "calibration.npz"
+        doc, ctx = diagnose.run(d, target, seed=seed, cache=cache, progress=False,
+                                calibration=saved if saved.exists() else None)
         contexts[name] = ctx
         print(f"[{i + 1}/{len(runs)}] {name}: named {doc['selected'] or 'nothing'} ({time.time() - t:.0f} s)", flush=True)
     return runs, contexts
@@ -113,14 +179,18 @@ def score(root: Path, runs: dict, out: Path, contexts: dict, cache: Path) -> dic
                    "candidates_tested": len(doc["ranking"]),
                    # not modelled, or no stream shows it here (viscoelasticity without a force)
                    "untested": true not in ("none", "several") and true not in {f["effect"] for f in doc["ranking"]}}
+            if true == "several":
+                # a pair or the realistic recording: which of its effects were named, and what else
+                row["named_true"] = [e for e in named if e in effects]
+                row["named_wrong"] = [e for e in named if e not in effects]
             if true not in ("none", "several"):
                 row["location"] = location(doc, base_none)
                 row["location_expected"] = dg.EXPECTED_DIMENSION.get(true)
                 found = next((f for f in doc["ranking"] if f["effect"] == true), None)
                 row["recovered"] = found["params"] if found and found["verdict"] == "present" else None
                 if row["detectable"] and not row["untested"] and named:
-                    ctx = contexts.get(n) or diagnose.run(runs[n][0], out / n, seed=runs[n][1], cache=cache,
-                                                          progress=False)[1]
+                    ctx = contexts.get(n) or diagnose.context(runs[n][0], out / n, runs[n][1],
+                                                              out / n / "calibration.npz", cache)[0]
                     red_true, _ = dg.reduction_with(ctx, [true])
                     # on the path the true effect is tested on (the chain, or the mechanics path)
                     path = doc.get("paths", {}).get(dg.path_of(ctx, next(c for c in ctx.lay.cands if c.name == true)),
@@ -134,7 +204,10 @@ def score(root: Path, runs: dict, out: Path, contexts: dict, cache: Path) -> dic
     nones = [r for r in rows if r["true"] == "none"]
     located = [r for r in rows if r["detectable"] and r.get("location_expected")]
     shrink = [r["shrinkage_ratio"] for r in rows if r.get("shrinkage_ratio") is not None]
+    several = [r for r in rows if r["true"] == "several"]
     summary = {
+        "several_effects_named_true": {r["run"]: r["named_true"] for r in several},
+        "several_effects_named_wrong": {r["run"]: r["named_wrong"] for r in several},
         "top1_accuracy": float(np.mean([r["first_present"] == r["true"] for r in single])) if single else None,
         "false_present_rate": float(sum(len(r["named"]) for r in nones) / max(1, sum(r["candidates_tested"] for r in nones))),
         "location_accuracy": float(np.mean([r["location"] == r["location_expected"] for r in located])) if located else None,
@@ -152,13 +225,19 @@ def main(argv=None):
     ap.add_argument("--rigs", nargs="+", default=["strip", "finger"])
     ap.add_argument("--out", type=Path, default=Path("results/validate_diagnosis"))
     ap.add_argument("--reg-seeds", type=int, default=3, help="regressor seeds on the no-effect recording (noise spread)")
+    ap.add_argument("--extras", action="store_true", help="also make and diagnose the recordings of step 0")
+    ap.add_argument("--record-only", action="store_true", help="make the extra recordings (step 0) and stop")
+    ap.add_argument("--cache", type=Path, default=None, help="folder of the cached reduced chains (default OUT/cache)")
     args = ap.parse_args(argv)
     jax.config.update("jax_enable_x64", True)
     from fem_jax.files import write_json
 
     t0 = time.time()
-    cache = args.out / "cache"
-    runs, contexts = blind_runs(args.data, args.rigs, args.out, args.reg_seeds, cache)
+    cache = args.cache or args.out / "cache"
+    extras = record_extras(args.rigs, args.out / "recordings") if args.extras or args.record_only else []
+    if args.record_only:
+        return 0
+    runs, contexts = blind_runs(args.data, args.rigs, args.out, args.reg_seeds, cache, extras)
     result = score(args.data, runs, args.out, contexts, cache)
     result["summary"]["wall_s"] = time.time() - t0
     write_json(args.out / "validation.json", result)

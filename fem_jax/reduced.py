@@ -85,6 +85,7 @@ class ReducedModel:
     snap_lam: jax.Array     # (k, n_act) their actuation [Pa, N] in the training spec's order
     snap_dq: jax.Array      # (k, r, n_act) their sensitivities dq/dlam [1/Pa, 1/N]
     snap_material: jax.Array  # (2,) (E [Pa], scale [-]) they were computed at
+    inert: jax.Array        # (r,) stiffness [N/m] holding padding modes at 0 (`common_shape`); 0 on trained modes
     static: ReducedStatic = field(metadata=dict(static=True))
 
     def estimate_frame(self, spec: est.InverseSpec, params: Params, target, known_values, u0, lam0) -> est.EstimateResult:
@@ -147,7 +148,7 @@ def assemble_reduced(model: Model, V, points, point_w, static: ReducedStatic) ->
         eff_V={name: jnp.asarray(B[dof_indices(cells[np.asarray(e)])].reshape(len(e), -1, 3, r))
                for name, (e, _, _) in model.effectors.items()},
         snap_q=jnp.zeros((0, r)), snap_lam=jnp.zeros((0, 0)), snap_dq=jnp.zeros((0, r, 0)),
-        snap_material=jnp.ones(2), static=static)
+        snap_material=jnp.ones(2), inert=jnp.zeros(r), static=static)
 
 
 # ---------------------------------------------------------------- energy, residual, tangent
@@ -179,7 +180,7 @@ def reduced_energy(rm: ReducedModel, q: jax.Array, params: Params) -> jax.Array:
     F = _gp_F(rm.gp_B, q)
     psi = sum(c * jax.vmap(energy_density, in_axes=(None, 0, None, None))(law, F, params.E, params.nu)
               for law, c in body_laws(rm.full.static.material, params))
-    return params.scale * jnp.dot(rm.gp_w, psi) + load_energy(rm, q, params)
+    return params.scale * jnp.dot(rm.gp_w, psi) + load_energy(rm, q, params) + 0.5 * jnp.dot(rm.inert, q * q)
 
 
 def reduced_residual(rm: ReducedModel, q: jax.Array, params: Params) -> jax.Array:
@@ -189,7 +190,7 @@ def reduced_residual(rm: ReducedModel, q: jax.Array, params: Params) -> jax.Arra
     P = sum(c * jax.vmap(first_piola, in_axes=(None, 0, None, None))(law, F, params.E, params.nu)
             for law, c in body_laws(rm.full.static.material, params))
     body = rm.gp_B.reshape(-1, q.shape[0]).T @ (rm.gp_w[:, None, None] * P).reshape(-1)
-    return params.scale * body + jax.grad(load_energy, argnums=1)(rm, q, params)
+    return params.scale * body + jax.grad(load_energy, argnums=1)(rm, q, params) + rm.inert * q
 
 
 def _project(Vloc, H):
@@ -213,7 +214,7 @@ def reduced_tangent(rm: ReducedModel, q: jax.Array, params: Params) -> jax.Array
         x = (rm.bar_x0 + _local(rm.bar_V, q, (2, 3))).reshape(-1, 6)
         Hb = jax.vmap(jax.hessian(lambda xb, l0, ea: bar_energy(xb.reshape(2, 3), l0, ea)))(x, rm.full.bar_l0, rm.full.bar_EA)
         K = K + _project(rm.bar_V, Hb)
-    return K
+    return K + jnp.diag(rm.inert)
 
 
 def reduced_newton(rm: ReducedModel, params: Params, q0: jax.Array,
@@ -230,6 +231,41 @@ def reduced_equilibrium(rm: ReducedModel, params: Params, q0: jax.Array | None =
     """Reduced equilibrium from q0 (default rest); result.u is q (r,)."""
     q0 = jnp.zeros(rm.V.shape[1]) if q0 is None else q0
     return reduced_newton(rm, params, q0)
+
+
+def common_shape(rms, params: Params) -> list:
+    """The reduced models rms (of one full mesh, with as many predictors each) padded to one
+    shape -- the most modes and kept quadrature points among them -- and one static, so that
+    each jitted function compiles once for all of them (the finger's four per-contact-point
+    models have 8-10 modes and 48-81 points: four compilations of every batched function, most
+    of a diagnosis' first evaluation). Exact: padded quadrature points weigh 0; padded modes
+    have zero basis vectors, so no load, readout or strain reaches them, and an inert stiffness
+    (the trained modes' mean stiffness at rest, at params: for conditioning) holds them at 0.
+    Models that differ in anything else are returned as they are."""
+    r = max(rm.V.shape[1] for rm in rms)
+    g = max(rm.gp_w.shape[0] for rm in rms)
+    if len({(rm.snap_q.shape[0], rm.snap_lam.shape, id(rm.full.static)) for rm in rms}) > 1:
+        return list(rms)
+    static = ReducedStatic(n_modes=r, n_points=g, pod_error=max(rm.static.pod_error for rm in rms),
+                           ecsw_error=max(rm.static.ecsw_error for rm in rms),
+                           n_snapshots=max(rm.static.n_snapshots for rm in rms),
+                           info=dict(padded_from=[[rm.V.shape[1], rm.gp_w.shape[0]] for rm in rms]))
+
+    def pad(a, axes_to):  # zeros appended along the given {axis: new length}
+        widths = [(0, axes_to.get(i, n) - n) for i, n in enumerate(a.shape)]
+        return jnp.pad(a, widths)
+
+    out = []
+    for rm in rms:
+        k = rm.V.shape[1]
+        stiff = float(jnp.mean(jnp.diag(reduced_tangent(rm, jnp.zeros(k), params))))
+        out.append(dataclasses.replace(
+            rm, V=pad(rm.V, {1: r}), gp_B=pad(rm.gp_B, {0: g, 3: r}), gp_w=pad(rm.gp_w, {0: g}),
+            vol_1=pad(rm.vol_1, {0: r}), vol_2=pad(rm.vol_2, {0: r, 1: r}), vol_3=pad(rm.vol_3, {0: r, 1: r, 2: r}),
+            bar_V=pad(rm.bar_V, {2: r}), pad_r=pad(rm.pad_r, {1: r}), grav_r=pad(rm.grav_r, {1: r}),
+            eff_V={n: pad(v, {3: r}) for n, v in rm.eff_V.items()}, snap_q=pad(rm.snap_q, {1: r}),
+            snap_dq=pad(rm.snap_dq, {1: r}), inert=jnp.zeros(r).at[k:].set(stiff), static=static))
+    return out
 
 
 # ---------------------------------------------------------------- training
@@ -569,7 +605,8 @@ def load_reduced(path, model: Model, fp: str) -> ReducedModel | None:
         return None
     if arrays["V"].shape[0] != model.static.n_free:
         return None
-    return ReducedModel(full=model, eff_V=eff_V, static=ReducedStatic(**meta["static"]), **arrays)
+    return ReducedModel(full=model, eff_V=eff_V, inert=jnp.zeros(arrays["V"].shape[1]),
+                        static=ReducedStatic(**meta["static"]), **arrays)
 
 
 def cached_reduced(directory, name: str, model: Model, spec: est.InverseSpec, params: Params, options: dict,

@@ -139,3 +139,30 @@ def test_a_saved_reduced_model_loads_only_under_its_own_fingerprint(finger_rom, 
     first = rd.cached_reduced(tmp_path / "cache", "t", model, spec, p, opts, train)
     again = rd.cached_reduced(tmp_path / "cache", "t", model, spec, p, opts, train)
     assert len(calls) == 1 and first is rm and np.array_equal(np.asarray(again.V), np.asarray(rm.V))
+
+
+def test_common_shape_is_exact_and_compiles_once(finger_rom):
+    """Models padded to one shape (more modes, more quadrature points) have the same equilibria
+    as before, their padding modes stay at zero, and one compilation serves them all."""
+    model, p, spec, rm = finger_rom
+    V = np.asarray(rm.V)
+    n = model.cells.shape[0] * model.qweights.shape[1]
+    big = rd.assemble_reduced(model, V, np.arange(n), np.ones(n), rm.static)
+    small = rd.assemble_reduced(model, V[:, :-2], np.arange(0, n, 2), 2 * np.ones(len(range(0, n, 2))), rm.static)
+    pb, ps = rd.common_shape([big, small], p)
+    assert pb.static is ps.static and ps.V.shape == big.V.shape and ps.gp_w.shape == big.gp_w.shape
+    assert np.all(np.asarray(ps.inert)[-2:] > 0) and np.all(np.asarray(ps.inert)[:-2] == 0)
+    pp = inv.with_actuation(model, spec, p, jnp.asarray(rd.sample_actuation(spec, 1, seed=5)[0]))
+    eq = jax.jit(lambda m, q: rd.reduced_newton(m, pp, q))
+    before = eq._cache_size()
+    for padded, plain in ((pb, big), (ps, small)):
+        a = eq(padded, jnp.zeros(padded.V.shape[1]))
+        b = rd.reduced_equilibrium(plain, pp)
+        assert bool(a.converged) and bool(b.converged)
+        np.testing.assert_allclose(np.asarray(padded.V @ a.u), np.asarray(plain.V @ b.u), rtol=0, atol=1e-12)
+        assert np.all(np.asarray(a.u)[plain.V.shape[1]:] == 0)
+    assert eq._cache_size() - before == 1
+    # models that cannot share one shape (another mesh, other predictors) are left as they are
+    with_pred = dataclasses.replace(small, snap_q=jnp.zeros((3, small.V.shape[1])))
+    out = rd.common_shape([big, with_pred], p)
+    assert out[0] is big and out[1] is with_pred
