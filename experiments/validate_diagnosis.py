@@ -7,7 +7,7 @@ against the lab's truth (a benchmark; run it in the background).
 Step 0 (--extras): the recordings the bundle lacks, made with the lab into OUT/recordings/ (kept and
 reused; `extra_plan`, fixed before any run): the no-effect condition at lab seeds 1-4, every effect
 at twice its realistic magnitude (`doubled`), a pair of effects at twice theirs, and a 5-minute
-recording with sensor drift on.
+recording with sensor drift on. Every recording under OUT/recordings/ is part of steps 1 and 2.
 Step 1 (blind): `experiments.diagnose.run` on each bundled recording of the rigs (datasets/<rig>_*,
 the tracker's clip sets excepted), on the extra recordings, and on the no-effect recording with
 --reg-seeds regressor training seeds; each result is kept in OUT/<run>/ and reused when present,
@@ -106,13 +106,16 @@ def extra_plan(rig: str) -> list:
     return sorted(plan, key=lambda p: any(e in lc.MECHANICAL for e in p[1].effects))
 
 
-def record_extras(rigs, folder: Path) -> list:
-    """Step 0: the extra recordings under folder (those present kept); returns their dirs."""
+def record_extras(rigs, folder: Path, only=None) -> list:
+    """Step 0: the extra recordings under folder (those present kept; only: just these run
+    names); returns their dirs."""
     from experiments.lab import recorder
 
     dirs = []
     for rig in rigs:
         for name, cfg in extra_plan(rig):
+            if only and name not in only:
+                continue
             target = folder / name
             if not (target / "dataset.json").exists():
                 t = time.time()
@@ -225,8 +228,9 @@ def main(argv=None):
     ap.add_argument("--rigs", nargs="+", default=["strip", "finger"])
     ap.add_argument("--out", type=Path, default=Path("results/validate_diagnosis"))
     ap.add_argument("--reg-seeds", type=int, default=3, help="regressor seeds on the no-effect recording (noise spread)")
-    ap.add_argument("--extras", action="store_true", help="also make and diagnose the recordings of step 0")
+    ap.add_argument("--extras", action="store_true", help="first make the missing recordings of step 0 (those made are always used)")
     ap.add_argument("--record-only", action="store_true", help="make the extra recordings (step 0) and stop")
+    ap.add_argument("--only", nargs="*", help="step 0: only these extra recordings (e.g. finger_pair_x2)")
     ap.add_argument("--cache", type=Path, default=None, help="folder of the cached reduced chains (default OUT/cache)")
     args = ap.parse_args(argv)
     jax.config.update("jax_enable_x64", True)
@@ -234,9 +238,13 @@ def main(argv=None):
 
     t0 = time.time()
     cache = args.cache or args.out / "cache"
-    extras = record_extras(args.rigs, args.out / "recordings") if args.extras or args.record_only else []
+    folder = args.out / "recordings"
+    if args.extras or args.record_only:
+        record_extras(args.rigs, folder, args.only)
     if args.record_only:
         return 0
+    # every extra recording made so far is diagnosed and scored, with --extras or without
+    extras = sorted(d for rig in args.rigs for d in folder.glob(f"{rig}_*") if (d / "dataset.json").exists())
     runs, contexts = blind_runs(args.data, args.rigs, args.out, args.reg_seeds, cache, extras)
     result = score(args.data, runs, args.out, contexts, cache)
     result["summary"]["wall_s"] = time.time() - t0
