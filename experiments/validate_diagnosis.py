@@ -25,7 +25,7 @@ Step 2 (scoring, the only step that opens truth.json):
   named effects over the reduction the true effect gives, fitted by the same machinery), and the
   recovered magnitudes of the effects found beside the truth's.
 Prints one JSON line {top1_accuracy, false_present_rate, location_accuracy, shrinkage_ratio,
-n_recordings, n_detectable, ...}; writes OUT/validation.json.
+n_recordings, n_detectable, ...}; writes OUT/validation.json and OUT/confusion.png.
 """
 from __future__ import annotations
 
@@ -207,10 +207,18 @@ def score(root: Path, runs: dict, out: Path, contexts: dict, cache: Path) -> dic
     nones = [r for r in rows if r["true"] == "none"]
     located = [r for r in rows if r["detectable"] and r.get("location_expected")]
     shrink = [r["shrinkage_ratio"] for r in rows if r.get("shrinkage_ratio") is not None]
-    several = [r for r in rows if r["true"] == "several"]
+    # recordings of several effects: what was named against each effect's own contribution,
+    # measured on its single-effect recording at the same magnitude (the bundle's: 1x; pairs: 2x)
+    own = {(r["rig"], r["run"]): r["contribution"] for r in rows}
+    several = {}
+    for r in rows:
+        if r["true"] != "several":
+            continue
+        tag = "_x2" if r["run"].endswith("_x2") else ""
+        several[r["run"]] = {"named": r["named"], "named_wrong": r["named_wrong"],
+                             "contributions": {e: own.get((r["rig"], f"{r['rig']}_{e}{tag}"))
+                                               for e in sorted(r["true_params"])}}
     summary = {
-        "several_effects_named_true": {r["run"]: r["named_true"] for r in several},
-        "several_effects_named_wrong": {r["run"]: r["named_wrong"] for r in several},
         "top1_accuracy": float(np.mean([r["first_present"] == r["true"] for r in single])) if single else None,
         "false_present_rate": float(sum(len(r["named"]) for r in nones) / max(1, sum(r["candidates_tested"] for r in nones))),
         "location_accuracy": float(np.mean([r["location"] == r["location_expected"] for r in located])) if located else None,
@@ -219,7 +227,28 @@ def score(root: Path, runs: dict, out: Path, contexts: dict, cache: Path) -> dic
         "n_detectable": {rig: sum(r["detectable"] for r in rows if r["rig"] == rig) for rig in {r["rig"] for r in rows}},
         "n_untested_effects_recorded": sum(r["untested"] for r in rows),
     }
-    return {"summary": summary, "confusion": confusion, "rows": rows}
+    return {"summary": summary, "confusion": confusion, "several": several, "rows": rows}
+
+
+def plot_confusion(confusion: dict, path: Path) -> None:
+    """The confusion matrix (true effect x first `present` effect, counts) as an image."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    true = sorted(confusion)
+    named = sorted({n for row in confusion.values() for n in row} | {"none"})
+    M = np.array([[confusion[t].get(n, 0) for n in named] for t in true])
+    fig, ax = plt.subplots(figsize=(1.2 + 0.55 * len(named), 1.0 + 0.45 * len(true)))
+    ax.imshow(M, cmap="Blues")
+    for i, j in zip(*np.nonzero(M)):
+        ax.text(j, i, str(M[i, j]), ha="center", va="center")
+    ax.set_xticks(range(len(named)), named, rotation=60, ha="right")
+    ax.set_yticks(range(len(true)), true)
+    ax.set_xlabel("first effect named present")
+    ax.set_ylabel("withheld effect (truth)")
+    fig.savefig(path, dpi=110, bbox_inches="tight")
+    plt.close(fig)
 
 
 def main(argv=None):
@@ -249,10 +278,12 @@ def main(argv=None):
     result = score(args.data, runs, args.out, contexts, cache)
     result["summary"]["wall_s"] = time.time() - t0
     write_json(args.out / "validation.json", result)
+    plot_confusion(result["confusion"], args.out / "confusion.png")
     for r in result["rows"]:
         print(f"{r['run']:32s} true {r['true']:20s} named {','.join(r['named']) or '-':30s} "
               f"contribution {r['contribution']:+.4f} (3 sigma {3 * r['sigma_none']:.4f}) "
               f"{'detectable' if r['detectable'] else ''} loc {r.get('location')}/{r.get('location_expected')}")
+    print("confusion (true: {first present: count}):", json.dumps(result["confusion"]))
     print(json.dumps(result["summary"]))
     return 0
 
