@@ -77,11 +77,12 @@ class Estimator:
         return replace(self.model, pad_weights=w, pad_dirs=d)
 
 
-def make_estimator(device: str | dv.Device) -> Estimator:
-    """The estimator of a device (a Device, a shipped id or a .toml path): its default mesh and
-    inverse problem (contact "one": the spec at its first contact pad, re-pointed per frame)."""
+def make_estimator(device: str | dv.Device, **mesh_options) -> Estimator:
+    """The estimator of a device (a Device, a shipped id or a .toml path): its default mesh
+    (mesh_options: `fem_jax.devices.device_mesh`'s, e.g. refine=2) and inverse problem (contact
+    "one": the spec at its first contact pad, re-pointed per frame)."""
     dev = device if isinstance(device, dv.Device) else dv.load(device)
-    model = dv.device_model(dev)
+    model = dv.device_model(dev, **mesh_options)
     params = dv.device_params(model, dev)
     if dev.contact == "all":
         return Estimator(dev, model, dv.device_spec(model, dev, params))

@@ -34,8 +34,10 @@ knows of such rigs, not from the synthetic lab. Each has a few parameters whose 
   (where a force is recorded: a rotational spring at the clamp turns the whole body by
   theta = c M about the base point, M the recorded force's moment about the clamp, so the
   estimator is given the targets turned back by theta and its markers are turned by theta).
-Effects not modelled here yet (UNTESTED; and those a recording lacks the stream for) are
-listed as `untested`, never as absent.
+- the model itself: `discretisation` (where the refined mesh is small enough to train a reduced
+  chain on, `refined_estimator`): the outputs blended (1 - w) base + w refined, w >= 0.
+Effects not modelled here yet (UNTESTED; and those a recording lacks the stream for or whose
+changed model is not at hand) are listed as `untested`, never as absent.
 
 **The regressor re-adapts.** A sensor effect changes the regressor's training inputs too: the
 regressor's output layer is a profile, refitted in closed form (ridge, RIDGE) on the training
@@ -112,9 +114,16 @@ EXPECTED_DIMENSION = {
     "sensor_hysteresis": "phase", "sensor_drift": "time", "sensor_coupling": "body", "time_offset": "rate",
     "marker_offsets": "load", "gravity": "load", "ft_bias_drift": "force", "clamp_compliance": "body",
     "viscoelastic": "rate", "material_stiffening": "load", "contact_location": "body", "wall_thickness": "pressure",
+    "discretisation": "load",
 }
-UNTESTED = ("wall_thickness", "discretisation")
-EFFECTS = tuple(EXPECTED_DIMENSION) + ("discretisation",)   # every effect the lab's configs name
+UNTESTED = ("wall_thickness",)
+# the discretisation candidate's changed model: the same body on its mesh with every grid cell
+# split REFINE**3 times, where that has at most REFINED_MAX_DOFS free DOFs (its reduced chain is
+# trained on full-order solves of it: the strip's 1,188 DOFs become 6,600, trained in ~4 min;
+# the bellows finger's 39,663 would become ~300,000). Elsewhere discretisation is untested.
+REFINE = 2
+REFINED_MAX_DOFS = 20_000
+EFFECTS = tuple(EXPECTED_DIMENSION)   # every effect the lab's configs name, and discretisation
 VISCO_TAUS_S = (0.5, 5.0)  # [s] the Prony terms' relaxation times (silicones: a fast and a slow one)
 
 
@@ -141,7 +150,7 @@ class Candidate(NamedTuple):
     mechanical: bool = False   # acts on the mechanics: tested on the MECHANICS path where a force is recorded
 
 
-def candidates(streams: tuple, n_markers: int) -> tuple[Candidate, ...]:
+def candidates(streams: tuple, n_markers: int, changed_models: tuple = ()) -> tuple[Candidate, ...]:
     """The candidate effects that apply to recordings with these instrument streams (besides
     the camera, the reference: "sensor" and, where recorded, "pressure" and "force"; the finger
     adds a time offset for each, the force sensor's bias and drift, and viscoelasticity, which
@@ -150,7 +159,9 @@ def candidates(streams: tuple, n_markers: int) -> tuple[Candidate, ...]:
     0.5 %/min of log R; 0.1 mm a marker axis; 1 deg of tilt; C20 / C10 = 0.2 (it adds ~0.6 % to
     the energy density at 10 % uniaxial strain); 0.02 N and 0.02 N/min of force bias and drift;
     0.5 mm of contact-point offset; 1 % overstress per Prony term; a clamp compliance of
-    0.003 rad/(N m) (0.1 mm at the tip of an 85 mm body under a 0.4 N m base moment)."""
+    0.003 rad/(N m) (0.1 mm at the tip of an 85 mm body under a 0.4 N m base moment).
+    changed_models: the mesh-changing candidates whose changed model is at hand
+    (`discretisation`: blend weight w toward the refined mesh's chain, relevance 0.1)."""
     streams = tuple(s for s in ("sensor", "pressure", "force") if s in streams)
     out = [
         Candidate("sensor_hysteresis", ("width",), ("-",), (0.01,), True),
@@ -172,6 +183,8 @@ def candidates(streams: tuple, n_markers: int) -> tuple[Candidate, ...]:
         out.append(Candidate("clamp_compliance", ("rad_per_nm",), ("rad/(N m)",), (3e-3,), True, mechanical=True))
         out.append(Candidate("viscoelastic", tuple(f"g_{tau:g}s" for tau in VISCO_TAUS_S), ("-",) * len(VISCO_TAUS_S),
                              (0.01,) * len(VISCO_TAUS_S), True, mechanical=True))
+    if "discretisation" in changed_models:
+        out.append(Candidate("discretisation", ("w",), ("-",), (0.1,), True, mechanical=True))
     return tuple(out)
 
 
@@ -415,7 +428,9 @@ def _fill_unconverged(F, ok):
 @dataclass(frozen=True, eq=False)
 class Context:
     """Everything the diagnosis holds fixed: the estimator and its reduced chain, the calibrated
-    regressor, the calibrated (log E, log scale), the sessions, and the candidates' layout."""
+    regressor, the calibrated (log E, log scale), the sessions, and the candidates' layout;
+    alts: {candidate name: (Estimator, ReducedChain)} of the changed models that mesh-changing
+    candidates blend with (`refined_estimator`)."""
 
     est: ch.Estimator
     red: ch.ReducedChain
@@ -425,6 +440,7 @@ class Context:
     lay: Layout
     spread: jax.Array
     M0: jax.Array
+    alts: dict = dataclasses.field(default_factory=dict)
 
     @property
     def rig(self) -> str:
@@ -501,9 +517,23 @@ def targets(ctx: Context, phi, name: str, jacobian: bool = False):
     return fn(ctx.reg, ctx.device, ctx.lay, phi, ctx.sessions["train"], ctx.sessions[name], ctx.spread, ctx.M0)
 
 
-def make_context(est, red, reg, mp: ch.ModelParams, data: idf.RigData, cands=None) -> Context:
+def refined_estimator(est: ch.Estimator) -> ch.Estimator | None:
+    """The estimator of the same device on its mesh refined REFINE times (the discretisation
+    candidate's changed model), or None: a device meshed from a file (nothing to refine) or one
+    whose refined mesh would exceed REFINED_MAX_DOFS."""
+    if "surface" not in est.device.mesh or est.model.static.n_free * REFINE ** 3 > REFINED_MAX_DOFS:
+        return None
+    fine = ch.make_estimator(est.device, refine=REFINE)
+    return fine if fine.model.static.n_free <= REFINED_MAX_DOFS else None
+
+
+def make_context(est, red, reg, mp: ch.ModelParams, data: idf.RigData, cands=None, alts=None) -> Context:
+    """The diagnosis' Context of the calibration (reg, mp) of the recordings data on the
+    estimator est and its reduced chain red; cands: the candidates (default: those the
+    recordings' streams and the changed models in alts allow)."""
+    alts = dict(alts or {})
     streams = set().union(*(rec.streams for rec in data.recordings.values()))
-    cands = candidates(tuple(streams), data.frames["train"].markers.shape[1]) if cands is None else cands
+    cands = candidates(tuple(streams), data.frames["train"].markers.shape[1], tuple(alts)) if cands is None else cands
     lay = layout(cands)
     # the training session keeps every frame: it is the regressor's profile, not a residual
     stride = FRAME_STRIDE[data.device.contact]
@@ -512,7 +542,7 @@ def make_context(est, red, reg, mp: ch.ModelParams, data: idf.RigData, cands=Non
     phi0 = jnp.zeros(lay.size)
     H0 = rg.features(reg, idf.regressor_inputs(data.device, readings(lay, phi0, sessions["train"], spread)))
     M0 = _profile_solution(H0, reg.norm, data.device, lay, phi0, sessions["train"])
-    return Context(est, red, reg, jnp.stack([mp.log_E, mp.log_scale]), sessions, lay, spread, M0)
+    return Context(est, red, reg, jnp.stack([mp.log_E, mp.log_scale]), sessions, lay, spread, M0, alts)
 
 
 
@@ -538,6 +568,72 @@ class Evaluation(NamedTuple):
     J: np.ndarray | None
     N: np.ndarray | None
     ok: np.ndarray
+
+
+def _chain_outputs(est, red, lay: Layout, phi, nuisance, pad_x, tg, known, dk_all, K: int, jacobian: bool):
+    """One reduced chain's estimates of the frames with targets tg (n, m) and known values known
+    (n, n_known) (pad_x (n,): their contact points [m]; dk_all (n, P): d known / d phi): markers
+    (n, K, 2) [m], force (n,) [N], ok (n,) converged, and (jacobian) d outputs / d targets
+    (n, d, m) and d outputs / d (nuisance, phi) (n, d, P + 2) through the model's parameters
+    and the known values (the targets' own dependence on phi is the caller's)."""
+    n, P = len(tg), lay.size
+    force = est.moving_contact
+    d = 2 * K + (1 if force else 0)
+    params = model_params(est, lay, phi, nuisance)
+    force_pred = np.zeros(n)
+    markers = np.zeros((n, K, 2))
+    ok = np.zeros(n, bool)
+    dout_dt = np.zeros((n, d, tg.shape[1]))
+    dout_dp = np.zeros((n, d, P + 2))
+    # tangent directions: each target component, the model parameters that move (the nuisance
+    # log E, log s and the tilt), and the pressure's time offset through the known value
+    dparams = jax.jacfwd(lambda v: model_params(est, lay, v[2:], v[:2]))(jnp.concatenate([nuisance, phi]))
+    # the stiffening term at zero weight changes no solution but costs every Newton step its
+    # Hessians: the solves leave it out, and it stays in only where its derivative is asked for
+    stiff = lay.get(phi, "material_stiffening")
+    solve_params = params._replace(stiffening=None) if stiff.size and float(stiff[0]) == 0.0 else params
+    if not jacobian:
+        params, dparams = solve_params, dparams._replace(stiffening=None) if solve_params.stiffening is None else dparams
+    moving = [j for j in range(P + 2) if jacobian and
+              any(float(jnp.max(jnp.abs(leaf[..., j]))) > 0 for leaf in jax.tree_util.tree_leaves(dparams))]
+    known_dirs = [j for j in range(dk_all.shape[1]) if np.any(dk_all[:, j] != 0)]
+    m_t = tg.shape[1]
+    D = (m_t + len(moving) + len(known_dirs)) if jacobian else 0
+    groups = ch.contact_groups(est, red, pad_x, n)
+    size = max(len(g) for _, g in groups)
+    for x, g_true in groups:
+        # every contact point's frames padded to the largest group's count (repeating its
+        # first frame; the copies are dropped): one compilation serves them all
+        g = np.concatenate([g_true, np.repeat(g_true[:1], size - len(g_true))])
+        keep = slice(0, len(g_true))
+        rm, spec = red.problems[x]
+        res = bt.estimate_batch(rm, spec, solve_params, tg[g], known[g], check=False)
+        ok[g_true] = (np.asarray(res.status) == Status.CONVERGED)[keep]
+        ng = len(g)
+        d_t = np.zeros((D, ng, m_t))
+        d_k = np.zeros((D, ng, known.shape[1]))
+        for j in range(m_t if jacobian else 0):
+            d_t[j, :, j] = 1.0
+        for i, j in enumerate(known_dirs):
+            d_k[m_t + len(moving) + i, :, 0] = dk_all[g, j]
+        sel = np.zeros((D, P + 2))
+        for i, j in enumerate(moving):
+            sel[m_t + i, j] = 1.0
+        d_p = jax.tree_util.tree_map(lambda leaf: jnp.tensordot(jnp.asarray(sel), jnp.moveaxis(leaf, -1, 0), 1),
+                                     dparams)
+        lam, mk, dl, dm = _outputs_jvp(rm, spec, params, tg[g], known[g], res, d_p, jnp.asarray(d_t),
+                                       jnp.asarray(d_k))
+        markers[g_true], force_pred[g_true] = np.asarray(mk)[keep], np.asarray(lam)[keep]
+        if not jacobian:
+            continue
+        col = np.asarray(dm).reshape(D, ng, -1)
+        col = (np.concatenate([col, np.asarray(dl)[:, :, None]], 2) if force else col)[:, keep]   # (D, n_g, d)
+        dout_dt[g_true] = np.moveaxis(col[:m_t], 0, 2)
+        for i, j in enumerate(moving):
+            dout_dp[g_true, :, j] += col[m_t + i]
+        for i, j in enumerate(known_dirs):
+            dout_dp[g_true, :, 2 + j] += col[m_t + len(moving) + i]
+    return markers, force_pred, ok, dout_dt, dout_dp
 
 
 def evaluate(ctx: Context, phi, nuisance, name: str, jacobian: bool = True, use_camera_targets: bool = False):
@@ -569,65 +665,28 @@ def evaluate(ctx: Context, phi, nuisance, name: str, jacobian: bool = True, use_
     force = ctx.est.moving_contact            # the chain's contact force against the force sensor
     lo, hi = ctx.device.pressure_range or (0.0, 0.0)
     known = known_pressure(lay, phi, s, lo, hi)[rows][:, None] if pressure else jnp.zeros((len(rows), 0))
-    params = model_params(ctx.est, lay, phi, nuisance)
     n, K = len(rows), cam.shape[1]
     d = 2 * K + (1 if force else 0)
     P = lay.size
-    force_pred = np.zeros(n)
-    markers = np.zeros((n, K, 2))
-    ok = np.zeros(n, bool)
-    dout_dt = np.zeros((n, d, tg.shape[1]))
-    dout_dp = np.zeros((n, d, P + 2))
-    # tangent directions: each target component, the model parameters that move (the nuisance
-    # log E, log s and the tilt), and the pressure's time offset through the known value
-    dparams = jax.jacfwd(lambda v: model_params(ctx.est, lay, v[2:], v[:2]))(jnp.concatenate([nuisance, phi]))
-    # the stiffening term at zero weight changes no solution but costs every Newton step its
-    # Hessians: the solves leave it out, and it stays in only where its derivative is asked for
-    stiff = lay.get(phi, "material_stiffening")
-    solve_params = params._replace(stiffening=None) if stiff.size and float(stiff[0]) == 0.0 else params
-    if not jacobian:
-        params, dparams = solve_params, dparams._replace(stiffening=None) if solve_params.stiffening is None else dparams
-    moving = [j for j in range(P + 2) if jacobian and
-              any(float(jnp.max(jnp.abs(leaf[..., j]))) > 0 for leaf in jax.tree_util.tree_leaves(dparams))]
     dk_all = (np.asarray(jax.jacfwd(lambda p: known_pressure(lay, p, s, lo, hi)[rows])(phi)) if pressure and jacobian
               else np.zeros((n, 0)))
-    known_dirs = [j for j in range(dk_all.shape[1]) if np.any(dk_all[:, j] != 0)]
-    m_t = tg.shape[1]
-    D = (m_t + len(moving) + len(known_dirs)) if jacobian else 0
-    groups = ch.contact_groups(ctx.est, ctx.red, s.pad_x[rows], len(rows))
-    size = max(len(g) for _, g in groups)
-    for x, g_true in groups:
-        # every contact point's frames padded to the largest group's count (repeating its
-        # first frame; the copies are dropped): one compilation serves them all
-        g = np.concatenate([g_true, np.repeat(g_true[:1], size - len(g_true))])
-        keep = slice(0, len(g_true))
-        rm, spec = ctx.red.problems[x]
-        res = bt.estimate_batch(rm, spec, solve_params, tg[g], known[g], check=False)
-        ok[g_true] = (np.asarray(res.status) == Status.CONVERGED)[keep]
-        ng = len(g)
-        d_t = np.zeros((D, ng, m_t))
-        d_k = np.zeros((D, ng, known.shape[1]))
-        for j in range(m_t if jacobian else 0):
-            d_t[j, :, j] = 1.0
-        for i, j in enumerate(known_dirs):
-            d_k[m_t + len(moving) + i, :, 0] = dk_all[g, j]
-        sel = np.zeros((D, P + 2))
-        for i, j in enumerate(moving):
-            sel[m_t + i, j] = 1.0
-        d_p = jax.tree_util.tree_map(lambda leaf: jnp.tensordot(jnp.asarray(sel), jnp.moveaxis(leaf, -1, 0), 1),
-                                     dparams)
-        lam, mk, dl, dm = _outputs_jvp(rm, spec, params, tg[g], known[g], res, d_p, jnp.asarray(d_t),
-                                       jnp.asarray(d_k))
-        markers[g_true], force_pred[g_true] = np.asarray(mk)[keep], np.asarray(lam)[keep]
-        if not jacobian:
-            continue
-        col = np.asarray(dm).reshape(D, ng, -1)
-        col = (np.concatenate([col, np.asarray(dl)[:, :, None]], 2) if force else col)[:, keep]   # (D, n_g, d)
-        dout_dt[g_true] = np.moveaxis(col[:m_t], 0, 2)
-        for i, j in enumerate(moving):
-            dout_dp[g_true, :, j] += col[m_t + i]
-        for i, j in enumerate(known_dirs):
-            dout_dp[g_true, :, 2 + j] += col[m_t + len(moving) + i]
+    chain_out = lambda est, red, jac: _chain_outputs(est, red, lay, phi, nuisance, s.pad_x[rows], tg, known, dk_all,
+                                                     K, jac)
+    markers, force_pred, ok, dout_dt, dout_dp = chain_out(ctx.est, ctx.red, jacobian)
+    w = lay.get(phi, "discretisation")
+    if w.size:  # the blend with the refined mesh's chain: (1 - w) base + w refined
+        w = float(w[0])
+        m_a, f_a, ok_a, dt_a, dp_a = chain_out(*ctx.alts["discretisation"], jacobian and w != 0.0)
+        ok = ok & ok_a
+        delta = np.concatenate([(m_a - markers).reshape(n, -1)] + ([(f_a - force_pred)[:, None]] if force else []), 1)
+        delta = np.where(ok[:, None], delta, 0.0)
+        if w != 0.0:  # (at w = 0 the base's numbers are kept as they are: the null is the base exactly)
+            markers = np.where(ok[:, None, None], (1 - w) * markers + w * m_a, markers)
+            force_pred = np.where(ok, (1 - w) * force_pred + w * f_a, force_pred)
+            if jacobian:
+                dout_dt, dout_dp = (1 - w) * dout_dt + w * dt_a, (1 - w) * dout_dp + w * dp_a
+        if jacobian:
+            dout_dp[:, :, 2 + lay.slices["discretisation"].start] = delta
     if clamp:  # and the camera sees it turned by theta
         markers_body = jnp.asarray(markers)
         markers = np.asarray(rotate_about_base(ctx.device, markers_body, th))

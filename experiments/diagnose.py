@@ -124,10 +124,11 @@ def report_md(result, where_base, meta) -> str:
 
 
 def context(dataset: Path, out: Path, seed: int = 0, calibration: Path | None = None, cache: Path | None = None,
-            device: Path | None = None, say=lambda m: None):
+            device: Path | None = None, say=lambda m: None, discretisation: bool = True):
     """(calibration.diagnosis Context, RigData, calibrated ModelParams, calibration info) of one
     dataset: its recordings loaded, the reduced chain (cached under cache, default out), the
-    calibration (given, or made and saved to out/calibration.npz)."""
+    calibration (given, or made and saved to out/calibration.npz), and (discretisation, where
+    `calibration.diagnosis.refined_estimator` allows) the refined mesh's reduced chain."""
     from calibration import chain as ch
     from calibration import diagnosis as dg
     from calibration import identify as idf
@@ -142,21 +143,28 @@ def context(dataset: Path, out: Path, seed: int = 0, calibration: Path | None = 
     red = ch.reduced_chain(est, ch.model_params(data.device.material.E), progress=True, cache=cache or out)
     reg, mp, info = calibrate(est, data, jax.random.PRNGKey(seed), out, calibration,
                               red if ch.chain_engine(est) == "reduced" else None)
-    return dg.make_context(est, red, reg, mp, data), data, mp, info
+    alts = {}
+    fine = dg.refined_estimator(est) if discretisation else None
+    if fine is not None:
+        say(f"reduced chain of the refined mesh ({fine.model.static.n_free} DOFs: the discretisation candidate)")
+        alts["discretisation"] = (fine, ch.reduced_chain(fine, ch.model_params(data.device.material.E), progress=True,
+                                                         cache=cache or out))
+    return dg.make_context(est, red, reg, mp, data, alts=alts), data, mp, info
 
 
 def run(dataset: Path, out: Path, seed: int = 0, calibration: Path | None = None, cache: Path | None = None,
-        progress: bool = True, device: Path | None = None):
+        progress: bool = True, device: Path | None = None, discretisation: bool = True):
     """Diagnose one dataset: (the diagnosis.json dict, also written to out; the
     calibration.diagnosis Context it ran on). device: the device file the recordings are of
-    (default: the shipped device the dataset names)."""
+    (default: the shipped device the dataset names); discretisation: False leaves that
+    candidate out (it costs a second reduced chain, trained once and cached)."""
     from calibration import diagnosis as dg
     from calibration import identify as idf
     from fem_jax.files import atomic_write, write_json
 
     t0 = time.time()
     say = (lambda m: print(f"[diagnose {time.time() - t0:6.1f} s] {m}", flush=True)) if progress else (lambda m: None)
-    ctx, data, mp, info = context(dataset, out, seed, calibration, cache, device, say)
+    ctx, data, mp, info = context(dataset, out, seed, calibration, cache, device, say, discretisation)
     est = ctx.est
     result = dg.diagnose(ctx, progress=say)
     sw = result["weights"]
@@ -206,9 +214,12 @@ def main(argv=None):
     ap.add_argument("--cache", type=Path, default=None, help="folder of the cached reduced chain (default: --out)")
     ap.add_argument("--device", type=Path, default=None,
                     help="the device file (.toml) the recordings are of (default: the shipped one the dataset names)")
+    ap.add_argument("--no-discretisation", action="store_true",
+                    help="leave the discretisation candidate out (it trains a reduced chain of the refined mesh)")
     args = ap.parse_args(argv)
     jax.config.update("jax_enable_x64", True)
-    doc, _ = run(args.dataset, args.out, args.seed, args.calibration, args.cache, device=args.device)
+    doc, _ = run(args.dataset, args.out, args.seed, args.calibration, args.cache, device=args.device,
+                 discretisation=not args.no_discretisation)
     print(json.dumps({"selected": doc["selected"], "ranking": [(f["effect"], f["verdict"]) for f in doc["ranking"]],
                       "gap_base": doc["gap_base"], "gap_final": doc["gap_final"], "wall_s": doc["wall_s"]}))
     return 0

@@ -17,7 +17,8 @@ Step 2 (scoring, the only step that opens truth.json):
   recording when its own contribution to the held-out gap (base model's mean marker error [mm],
   plus for the finger its mean force error [N] over 0.5 N) over the no-effect recording exceeds 3
   sigma of that gap's spread over the no-effect runs (regressor seeds; lab seeds where recorded);
-- the confusion matrix (true effect x first `present` effect, "none" where none);
+- the confusion matrix (true effect x first `present` effect, "none" where none; effects that
+  name the twin's own model-form differences (`background`) are right anywhere, kept apart);
 - top1_accuracy (among detectable single-effect recordings, the first present effect is the true
   one), false_present_rate (present verdicts on no-effect runs over candidates tested),
   location_accuracy (the "where" dimension that stands out most against the no-effect recording is
@@ -125,7 +126,20 @@ def record_extras(rigs, folder: Path, only=None) -> list:
     return dirs
 
 
-def blind_runs(root: Path, rigs, out: Path, reg_seeds: int, cache: Path, extras=()):
+def background(truth_doc: dict) -> set:
+    """The candidates that name one of the twin's own model-form differences, listed in its truth
+    file (right on any recording, never a false "present"; the issue's "background"): its
+    built-in stiffening (Yeoh c2, c3 > 0) and its finer mesh (`twin_dofs`). The recording's own
+    effects are not background."""
+    tw = truth_doc.get("twin", {})
+    out = {"discretisation"} if truth_doc.get("twin_dofs") else set()
+    if tw.get("c2", 0) or tw.get("c3", 0):
+        out.add("material_stiffening")
+    return out - set(truth_doc["config"]["effects"])
+
+
+def blind_runs(root: Path, rigs, out: Path, reg_seeds: int, cache: Path, extras=(), discretisation: bool = True,
+               score_only: bool = False):
     """Step 1: the diagnosis on every recording (no truth opened): the bundled ones under root and
     the extra dirs. Returns {run name: (dataset dir, regressor seed)} and keeps each result's
     directory under out."""
@@ -141,6 +155,8 @@ def blind_runs(root: Path, rigs, out: Path, reg_seeds: int, cache: Path, extras=
                 for k in range(1, reg_seeds):
                     runs[f"{d.name}_seed{k}"] = (d, k)
     runs.update({d.name: (d, 0) for d in extras})
+    if score_only:  # the runs diagnosed so far (e.g. by one process per dataset), nothing else
+        return {n: v for n, v in runs.items() if (out / n / "diagnosis.json").exists()}, {}
     contexts = {}
     for i, (name, (d, seed)) in enumerate(runs.items()):
         target = out / name
@@ -149,13 +165,13 @@ def blind_runs(root: Path, rigs, out: Path, reg_seeds: int, cache: Path, extras=
         t = time.time()
         saved = target / "calibration.npz"
         doc, ctx = diagnose.run(d, target, seed=seed, cache=cache, progress=False,
-                                calibration=saved if saved.exists() else None)
+                                calibration=saved if saved.exists() else None, discretisation=discretisation)
         contexts[name] = ctx
         print(f"[{i + 1}/{len(runs)}] {name}: named {doc['selected'] or 'nothing'} ({time.time() - t:.0f} s)", flush=True)
     return runs, contexts
 
 
-def score(root: Path, runs: dict, out: Path, contexts: dict, cache: Path) -> dict:
+def score(root: Path, runs: dict, out: Path, contexts: dict, cache: Path, discretisation: bool = True) -> dict:
     """Step 2: the truth opened, the figures of the module docstring."""
     from calibration import diagnosis as dg
     from experiments import diagnose
@@ -173,10 +189,14 @@ def score(root: Path, runs: dict, out: Path, contexts: dict, cache: Path) -> dic
                 continue
             effects = sorted(truth[n]["config"]["effects"])
             true = "none" if not effects else effects[0] if len(effects) == 1 else "several"
-            named = [f["effect"] for f in doc["ranking"] if f["verdict"] == "present"]
+            # the twin's model-form differences named present are right, and kept apart
+            bg = background(truth[n])
+            present = [f["effect"] for f in doc["ranking"] if f["verdict"] == "present"]
+            named = [e for e in present if e not in bg]
             contribution = _gap(doc) - _gap(base_none)
             row = {"run": n, "rig": rig, "true": true, "true_params": truth[n]["config"]["effects"],
-                   "named": named, "first_present": named[0] if named else "none",
+                   "named": named, "named_background": [e for e in present if e in bg],
+                   "first_present": named[0] if named else "none",
                    "contribution": contribution, "sigma_none": sigma,
                    "detectable": bool(true not in ("none", "several") and contribution > 3 * sigma),
                    "candidates_tested": len(doc["ranking"]),
@@ -193,7 +213,8 @@ def score(root: Path, runs: dict, out: Path, contexts: dict, cache: Path) -> dic
                 row["recovered"] = found["params"] if found and found["verdict"] == "present" else None
                 if row["detectable"] and not row["untested"] and named:
                     ctx = contexts.get(n) or diagnose.context(runs[n][0], out / n, runs[n][1],
-                                                              out / n / "calibration.npz", cache)[0]
+                                                              out / n / "calibration.npz", cache,
+                                                              discretisation=discretisation)[0]
                     red_true, _ = dg.reduction_with(ctx, [true])
                     # on the path the true effect is tested on (the chain, or the mechanics path)
                     path = doc.get("paths", {}).get(dg.path_of(ctx, next(c for c in ctx.lay.cands if c.name == true)),
@@ -261,6 +282,8 @@ def main(argv=None):
     ap.add_argument("--record-only", action="store_true", help="make the extra recordings (step 0) and stop")
     ap.add_argument("--only", nargs="*", help="step 0: only these extra recordings (e.g. finger_pair_x2)")
     ap.add_argument("--cache", type=Path, default=None, help="folder of the cached reduced chains (default OUT/cache)")
+    ap.add_argument("--no-discretisation", action="store_true", help="leave that candidate out (diagnose's option)")
+    ap.add_argument("--score-only", action="store_true", help="score the runs already diagnosed under OUT, run none")
     args = ap.parse_args(argv)
     jax.config.update("jax_enable_x64", True)
     from fem_jax.files import write_json
@@ -274,8 +297,9 @@ def main(argv=None):
         return 0
     # every extra recording made so far is diagnosed and scored, with --extras or without
     extras = sorted(d for rig in args.rigs for d in folder.glob(f"{rig}_*") if (d / "dataset.json").exists())
-    runs, contexts = blind_runs(args.data, args.rigs, args.out, args.reg_seeds, cache, extras)
-    result = score(args.data, runs, args.out, contexts, cache)
+    disc = not args.no_discretisation
+    runs, contexts = blind_runs(args.data, args.rigs, args.out, args.reg_seeds, cache, extras, disc, args.score_only)
+    result = score(args.data, runs, args.out, contexts, cache, disc)
     result["summary"]["wall_s"] = time.time() - t0
     write_json(args.out / "validation.json", result)
     plot_confusion(result["confusion"], args.out / "confusion.png")

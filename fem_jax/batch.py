@@ -63,6 +63,9 @@ MAX_IMPLICIT_CHUNK = 64
 _RUNNING = -1
 
 
+SETTLE_STEPS = 30  # Newton steps that settle the snapshots under a dead load (`snapshot_table`)
+
+
 class SnapshotTable(NamedTuple):
     """The reduced model's predictors at one material (k reduced equilibria): q (k, r) states,
     lam (k, n_act) [Pa, N] the actuation that holds them at this material, dq (k, r, n_act)
@@ -104,8 +107,9 @@ def load_scale(spec: est.InverseSpec, params: Params, material) -> jax.Array:
 
 
 def snapshot_table(rm: ReducedModel, spec: est.InverseSpec, params: Params) -> SnapshotTable:
-    """The ReducedModel's predictors moved to params' material (`load_scale`), with
-    their readouts and W (computed once per batch, shared by its frames)."""
+    """The ReducedModel's predictors moved to params' material (`load_scale`) and, under a dead
+    load (gravity), settled into equilibrium with it, with their readouts and W (computed once
+    per batch, shared by its frames)."""
     if rm.snap_q.shape[0] == 0:
         raise ValueError("the reduced model keeps no predictors (build it with reduced.build_reduced, or add "
                          "them with reduced.with_predictors)")
@@ -113,10 +117,22 @@ def snapshot_table(rm: ReducedModel, spec: est.InverseSpec, params: Params) -> S
         raise ValueError(f"the reduced model was trained for {rm.snap_lam.shape[1]} actuators, the spec has "
                          f"{spec.n} {spec.actuators}")
     c = load_scale(spec, params, rm.snap_material)
-    dq = rm.snap_dq / c
+    lam, dq = rm.snap_lam * c, rm.snap_dq / c
+    floor = _load_floor(rm, spec, params)
+
+    def settle(q, l):  # one snapshot re-equilibrated under the dead load, and its dq/dlam there
+        p = est.with_actuation(rm.full, spec, params, l)
+        q, _, lu = equilibrium_steps(rm, p, q, _equilibrium_tol(rm, spec, p, floor), SETTLE_STEPS, "newton")
+        return q, -lu_solve(lu, actuation_rhs(rm, spec, p, q))
+
+    # the snapshots hold no gravity: under a dead load (a tilted mount) they are no equilibria,
+    # and a slender body's sag (the strip at 2 deg: ~8 Newton steps from rest) is more than a
+    # frame's step budget -- predicted from them, every frame failed; settled here once a batch
+    q, dq = jax.lax.cond(jnp.any(params.density * params.gravity != 0),
+                         lambda: jax.vmap(settle)(rm.snap_q, lam), lambda: (rm.snap_q, dq))
     read = lambda q: reduced_readout(rm, spec, q)
-    J = jax.vmap(jax.jacfwd(read))(rm.snap_q)  # (k, m, r)
-    return SnapshotTable(rm.snap_q, rm.snap_lam * c, dq, jax.vmap(read)(rm.snap_q), jnp.einsum("kmr,krn->kmn", J, dq))
+    J = jax.vmap(jax.jacfwd(read))(q)  # (k, m, r)
+    return SnapshotTable(q, lam, dq, jax.vmap(read)(q), jnp.einsum("kmr,krn->kmn", J, dq))
 
 
 def predict(table: SnapshotTable, spec: est.InverseSpec, target, known_values):

@@ -157,6 +157,26 @@ def test_batch_converges_on_every_strip_frame(strip_case):
     assert float(np.abs(np.asarray(out_far.markers - out.markers)).max()) < 1e-6 * length
 
 
+def test_batch_converges_on_a_tilted_strip(strip_case):
+    """Under its own weight in the bending plane (a mount tilted 3 deg) the slender strip sags
+    further than a frame's Newton budget reaches from the (weightless) snapshots: the batch
+    settles its predictors under the load first, and its estimates are the sequential reduced
+    estimator's (which starts from rest)."""
+    strip, p, spec, rm, targets, _ = strip_case
+    g = 9.81 * np.sin(np.deg2rad(3.0))
+    tilted = p._replace(gravity=jnp.array([0.0, 0.0, -g]))
+    out = bt.estimate_batch(rm, spec, tilted, targets[::4])
+    assert np.all(np.asarray(out.status) == inv.CONVERGED), np.asarray(out.status)
+    length = float(np.ptp(np.asarray(strip.nodes)[:, 0]))
+    for k in (0, 3, 6):
+        one = inv.estimate(rm, spec, tilted, targets[4 * k], [])
+        assert int(one.status) == inv.CONVERGED
+        assert float(np.abs(np.asarray(one.markers - out.markers[k])).max()) < 1e-6 * length
+    # the load changes the answer: the untilted estimates differ by more than the tolerance
+    flat = bt.estimate_batch(rm, spec, p, targets[::4])
+    assert float(np.abs(np.asarray(flat.lam - out.lam)).max()) > 1e-4 * float(np.abs(np.asarray(flat.lam)).max())
+
+
 _SHARDED = """
 import pickle, sys
 import jax

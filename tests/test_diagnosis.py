@@ -65,6 +65,7 @@ def test_score_gradient_matches_central_differences(strip_ctx):
     phi[sl["marker_offsets"]] = 2e-5 * np.cos(np.arange(sl["marker_offsets"].stop - sl["marker_offsets"].start))
     ev = dg.evaluate(ctx, phi, ctx.nuisance0, "val")
     ok = ev.ok
+    assert ok.sum() > 0.9 * len(ok)   # (at 2 deg of tilt every frame failed before the settled predictors)
     u = np.einsum("ndp,nd->p", ev.J[ok], ev.r[ok])
     loss = lambda p: 0.5 * np.sum(dg.evaluate(ctx, p, ctx.nuisance0, "val", jacobian=False).r[ok] ** 2)
     cols = [sl["sensor_hysteresis"].start, sl["sensor_drift"].start, sl["sensor_drift"].start + 1,
@@ -79,6 +80,45 @@ def test_score_gradient_matches_central_differences(strip_ctx):
         fd = (loss(phi + e) - loss(phi - e)) / 2
         analytic = float(u @ e)
         assert abs(analytic - fd) <= 1e-5 * max(abs(fd), 1e-3 * float(np.abs(u[cols] * e[cols]).sum())), (analytic, fd)
+
+
+def test_mesh_blend_is_the_base_at_zero_and_its_gradient_is_exact(strip_ctx):
+    """The discretisation candidate blends the outputs with a changed model's chain: at w = 0 the
+    residuals are the base chain's exactly, and the score's gradient in w and, at w != 0, in
+    the other parameters through both chains matches central differences. The changed model here
+    is the strip on a *coarser* mesh (the blend does not care which way the mesh changes; the
+    refined one, `refined_estimator`, takes minutes to train)."""
+    data, est, red, reg, mp, ctx = strip_ctx
+    coarse = ch.make_estimator(data.device, max_cell=(0.012, 0.01, 0.002), min_cell=None)
+    assert coarse.model.static.n_free < est.model.static.n_free
+    blend = dg.make_context(est, red, reg, mp, data, alts={"discretisation": (coarse, ch.reduced_chain(coarse, mp))})
+    assert "discretisation" in {c.name for c in blend.lay.cands} and "discretisation" not in dg.untested(blend.lay)
+    assert "discretisation" in dg.untested(ctx.lay)   # without a changed model it is untested, not absent
+    assert dg.refined_estimator(est).model.static.n_free <= dg.REFINED_MAX_DOFS   # the strip's own: 6,600 DOFs
+    sl = blend.lay.slices
+    phi0 = np.zeros(blend.lay.size)
+    ev_b, ev_0 = dg.evaluate(blend, phi0, blend.nuisance0, "val"), dg.evaluate(ctx, np.zeros(ctx.lay.size), ctx.nuisance0, "val")
+    ok = ev_b.ok
+    assert ok.sum() > 0.9 * len(ok) and not np.any(ok & ~ev_0.ok)
+    np.testing.assert_array_equal(ev_b.r[ok], ev_0.r[ok])
+    # the coarse chain's outputs differ: the w column is not zero
+    w_col = sl["discretisation"].start
+    assert np.abs(ev_b.J[ok][:, :, w_col]).max() > 1e-3
+    # at w = 0 along w alone; at w = 0.3 with the sensor and the tilt on (their derivatives
+    # through both chains), as the score test and the fits use them
+    moved = np.zeros(blend.lay.size)
+    moved[[w_col, sl["sensor_hysteresis"].start, sl["gravity"].start]] = [0.3, 0.02, 2.0]
+    for point, cols, step in ((phi0, [w_col], [1e-3]),
+                              (moved, [w_col, sl["sensor_hysteresis"].start, sl["gravity"].start], [1e-3, 2e-6, 2e-4])):
+        ev = dg.evaluate(blend, point, blend.nuisance0, "val")
+        m = ev.ok
+        assert m.sum() > 0.9 * len(m)
+        u = np.einsum("ndp,nd->p", ev.J[m], ev.r[m])
+        loss = lambda p: 0.5 * np.sum(dg.evaluate(blend, p, blend.nuisance0, "val", jacobian=False).r[m] ** 2)
+        e = np.zeros_like(point)
+        e[cols] = step
+        fd = (loss(point + e) - loss(point - e)) / 2
+        assert abs(float(u @ e) - fd) <= 1e-5 * max(abs(fd), 1e-3 * float(np.abs(u[cols] * e[cols]).sum())), (u @ e, fd)
 
 
 @pytest.fixture(scope="module")
@@ -96,7 +136,9 @@ def test_blind_strip_marker_offsets_no_wrong_cause_and_never_reads_truth(tmp_pat
     from experiments import diagnose
 
     with file_access() as events:
-        doc, _ = diagnose.run(DATA / "strip_marker_offsets", tmp_path / "out", progress=False, cache=strip_chain_cache)
+        # discretisation left out: the refined mesh's chain trains for minutes (tested above on a coarser one)
+        doc, _ = diagnose.run(DATA / "strip_marker_offsets", tmp_path / "out", progress=False, cache=strip_chain_cache,
+                              discretisation=False)
     assert not [e for e in events if "truth.json" in e[1]]
     assert any(p.endswith("sensor.npz") for _, p in events)
     assert {f["effect"] for f in doc["ranking"] if f["verdict"] == "present"} <= {"marker_offsets"}
@@ -109,7 +151,8 @@ def test_blind_strip_marker_offsets_no_wrong_cause_and_never_reads_truth(tmp_pat
 def test_blind_strip_no_effect_names_nothing(tmp_path, strip_chain_cache):
     from experiments import diagnose
 
-    doc, _ = diagnose.run(DATA / "strip_none", tmp_path / "out", progress=False, cache=strip_chain_cache)
+    doc, _ = diagnose.run(DATA / "strip_none", tmp_path / "out", progress=False, cache=strip_chain_cache,
+                          discretisation=False)
     assert [f["effect"] for f in doc["ranking"] if f["verdict"] == "present"] == []
     assert doc["gap_final"] == doc["gap_base"]
 
@@ -157,7 +200,10 @@ def test_finger_candidates_cover_its_streams():
     strip = {c.name for c in dg.candidates(("sensor", "camera"), 11)}
     assert "viscoelastic" in cands and "viscoelastic" not in strip      # only a recorded force shows it
     assert "viscoelastic" in dg.untested(dg.layout(dg.candidates(("sensor", "camera"), 11)))
-    assert set(dg.untested(dg.layout(cands.values()))) == set(dg.UNTESTED)
+    # discretisation is untested where no refined model is at hand (the bellows finger's would be
+    # ~300,000 DOFs), not absent
+    assert set(dg.untested(dg.layout(cands.values()))) == set(dg.UNTESTED) | {"discretisation"}
+    assert dg.refined_estimator(ch.make_estimator(finger.device)) is None
     assert ch.make_estimator(finger.device).pad_x  # the finger's contact points exist for its chain
 
 
