@@ -183,7 +183,10 @@ def score(root: Path, runs: dict, out: Path, contexts: dict, cache: Path, discre
         none_runs = [n for n in docs if docs[n]["rig"] == rig and not truth[n]["config"]["effects"]]
         none_gaps = np.array([_gap(docs[n]) for n in none_runs])
         sigma = float(np.std(none_gaps, ddof=1)) if len(none_gaps) > 1 else float("nan")
-        base_none = docs[f"{rig}_none"]
+        # the bundled no-effect recording at regressor seed 0 (a rig is named by its device id,
+        # e.g. finger_bellows; its recordings by the lab's rig, finger_*)
+        base_name = next(n for n in none_runs if runs[n][0].name.endswith("_none") and runs[n][1] == 0)
+        base_none, prefix = docs[base_name], base_name[:-len("_none")]
         for n, doc in docs.items():
             if doc["rig"] != rig:
                 continue
@@ -194,7 +197,7 @@ def score(root: Path, runs: dict, out: Path, contexts: dict, cache: Path, discre
             present = [f["effect"] for f in doc["ranking"] if f["verdict"] == "present"]
             named = [e for e in present if e not in bg]
             contribution = _gap(doc) - _gap(base_none)
-            row = {"run": n, "rig": rig, "true": true, "true_params": truth[n]["config"]["effects"],
+            row = {"run": n, "rig": rig, "prefix": prefix, "true": true, "true_params": truth[n]["config"]["effects"],
                    "named": named, "named_background": [e for e in present if e in bg],
                    "first_present": named[0] if named else "none",
                    "contribution": contribution, "sigma_none": sigma,
@@ -230,14 +233,14 @@ def score(root: Path, runs: dict, out: Path, contexts: dict, cache: Path, discre
     shrink = [r["shrinkage_ratio"] for r in rows if r.get("shrinkage_ratio") is not None]
     # recordings of several effects: what was named against each effect's own contribution,
     # measured on its single-effect recording at the same magnitude (the bundle's: 1x; pairs: 2x)
-    own = {(r["rig"], r["run"]): r["contribution"] for r in rows}
+    own = {r["run"]: r["contribution"] for r in rows}
     several = {}
     for r in rows:
         if r["true"] != "several":
             continue
         tag = "_x2" if r["run"].endswith("_x2") else ""
         several[r["run"]] = {"named": r["named"], "named_wrong": r["named_wrong"],
-                             "contributions": {e: own.get((r["rig"], f"{r['rig']}_{e}{tag}"))
+                             "contributions": {e: own.get(f"{r['prefix']}_{e}{tag}")
                                                for e in sorted(r["true_params"])}}
     summary = {
         "top1_accuracy": float(np.mean([r["first_present"] == r["true"] for r in single])) if single else None,
