@@ -128,12 +128,15 @@ def regressor_inputs(device: dv.Device, resistance) -> np.ndarray:
     return rg.windows(resistance, WINDOW) if device.readout["regressor"] == "cnn_window" else resistance
 
 
-def init_regressor(device: dv.Device, key, n_seg: int, n_out: int, norm=None):
+def init_regressor(device: dv.Device, key, n_seg: int, n_out: int, norm=None, members: int = 1):
     """A fresh regressor of the device's kind (readout.regressor: "cnn_window", the strip's CNN
-    over the last WINDOW frames; "mlp", the finger's per-frame MLP)."""
-    if device.readout["regressor"] == "cnn_window":
-        return rg.init_strip_cnn(key, n_seg=n_seg, window=WINDOW, n_out=n_out, norm=norm)
-    return rg.init_finger_mlp(key, n_seg=n_seg, n_out=n_out, norm=norm)
+    over the last WINDOW frames; "mlp", the finger's per-frame MLP); members > 1: an Ensemble of
+    that many, initialised from keys split from `key`."""
+    def one(k):
+        if device.readout["regressor"] == "cnn_window":
+            return rg.init_strip_cnn(k, n_seg=n_seg, window=WINDOW, n_out=n_out, norm=norm)
+        return rg.init_finger_mlp(k, n_seg=n_seg, n_out=n_out, norm=norm)
+    return one(key) if members == 1 else rg.ensemble([one(k) for k in jax.random.split(key, members)])
 
 
 def regressor_targets(params, data: RigData, session: str) -> np.ndarray:
@@ -153,12 +156,22 @@ def training_set(data: RigData):
     return x, y
 
 
-def fit_regressor(data: RigData, key, steps: int = 3000, lr: float = 2e-3, batch: int = 64):
-    """Stage 1: the regressor on nominal shape vectors of the training frames. Returns
-    (params, loss history (steps,)); FitError on non-finite training frames (named)."""
+# Members of the regressor ensemble. On the strip's no-effect recording the validation
+# session's shape error of one CNN spans 0.0080-0.0133 rad over four training keys, and a
+# key's draw moved the diagnosis' held-out gap as much as the effects it looks for; the mean of
+# four has 0.0086, and training costs four times 5 s.
+REGRESSOR_MEMBERS = 4
+
+
+def fit_regressor(data: RigData, key, steps: int = 3000, lr: float = 2e-3, batch: int = 64,
+                  members: int = REGRESSOR_MEMBERS):
+    """Stage 1: the regressor (an Ensemble of `members`, or one network for 1) on nominal shape
+    vectors of the training frames. Returns (params, loss history (steps,)); FitError on
+    non-finite training frames (named)."""
     x, y = training_set(data)
     k_init, k_fit = jax.random.split(key)
-    params = init_regressor(data.device, k_init, x.shape[-1], y.shape[1], norm=rg.fit_normalisation(x, y))
+    params = init_regressor(data.device, k_init, x.shape[-1], y.shape[1], norm=rg.fit_normalisation(x, y),
+                            members=members)
     return rg.fit(params, x, y, steps, lr, min(batch, len(x)), k_fit)
 
 
@@ -580,8 +593,9 @@ def save_calibration(path, device: dv.Device, regressor, mp: ch.ModelParams) -> 
     leaves = jax.tree_util.tree_leaves(regressor)
     n_seg = int(regressor.norm.x_mean.shape[0])
     n_out = int(regressor.norm.y_mean.shape[0])
+    members = regressor.size if isinstance(regressor, rg.Ensemble) else 1
     meta = {"kind": "calibration", "device": device.id, "regressor": device.readout["regressor"],
-            "n_seg": n_seg, "n_out": n_out, "E_pa": float(np.exp(mp.log_E)), "scale": float(np.exp(mp.log_scale))}
+            "n_seg": n_seg, "n_out": n_out, "members": members, "E_pa": float(np.exp(mp.log_E)), "scale": float(np.exp(mp.log_scale))}
     arrays = {f"regressor/{i:03d}": np.asarray(x) for i, x in enumerate(leaves)}
     arrays |= {"model/log_E": np.asarray(mp.log_E), "model/log_scale": np.asarray(mp.log_scale)}
     write_checkpoint(path, meta, arrays)
@@ -599,12 +613,14 @@ def load_calibration(path, device: dv.Device):
     if meta["device"] != device.id or meta["regressor"] != device.readout["regressor"]:
         raise refuse(f"a calibration of device {meta['device']!r} ({meta['regressor']}), not of {device.id!r} "
                      f"({device.readout['regressor']})")
-    template = init_regressor(device, jax.random.PRNGKey(0), meta["n_seg"], meta["n_out"])
+    # "members" absent: a file from before the ensembles, one network
+    template = init_regressor(device, jax.random.PRNGKey(0), meta["n_seg"], meta["n_out"],
+                              members=int(meta.get("members", 1)))
     leaves, treedef = jax.tree_util.tree_flatten(template)
     got = [arrays.get(f"regressor/{i:03d}") for i in range(len(leaves))]
     if len(arrays) != len(leaves) + 2 or any(g is None or g.shape != np.shape(t) for g, t in zip(got, leaves)):
         raise refuse(f"its arrays do not fit a {meta['regressor']} regressor of {meta['n_seg']} inputs and "
-                     f"{meta['n_out']} outputs")
+                     f"{meta['n_out']} outputs ({meta.get('members', 1)} member(s))")
     reg = jax.tree_util.tree_unflatten(treedef, [jnp.asarray(g) for g in got])
     mp = ch.ModelParams(jnp.asarray(arrays["model/log_E"]), jnp.asarray(arrays["model/log_scale"]))
     return reg, mp, meta

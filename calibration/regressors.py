@@ -38,8 +38,8 @@ import numpy as np
 import optax
 
 __all__ = [
-    "FINGER_DROPOUT", "STRIP_DROPOUT", "Conv", "Dense", "FingerMLP", "Normalisation", "StripCNN",
-    "apply", "features", "fit", "fit_normalisation", "identity_normalisation", "init_finger_mlp", "init_strip_cnn",
+    "FINGER_DROPOUT", "STRIP_DROPOUT", "Conv", "Dense", "Ensemble", "FingerMLP", "Normalisation", "StripCNN",
+    "apply", "ensemble", "features", "fit", "fit_normalisation", "identity_normalisation", "init_finger_mlp", "init_strip_cnn",
     "listed", "mse_loss", "nonfinite_samples", "output_layer", "windows",
 ]
 
@@ -84,6 +84,44 @@ class FingerMLP(NamedTuple):
     """Finger regressor: `layers`, Dense layers; ReLU and dropout after all but the last."""
     norm: Normalisation
     layers: tuple[Dense, ...]
+
+
+class Ensemble(NamedTuple):
+    """K regressors of one kind trained alike from K initial weights, their outputs averaged.
+
+    members: a StripCNN or FingerMLP whose every leaf has a leading axis (K,), the normalisation
+    included (the same for every member: it is fitted from the data, not trained). Averaging cuts
+    the part of a network's held-out error that depends on its training key alone (its init and
+    minibatch order): on the strip that part is as large as the error's spread over recordings.
+    Since the output layers are linear, the average is itself one network whose features are the
+    members' side by side (`features`) and whose output layer is theirs stacked over K
+    (`output_layer`): the diagnosis' profile of the output layer sees one regressor either way.
+    """
+    members: StripCNN | FingerMLP
+
+    @property
+    def norm(self) -> Normalisation:
+        return jax.tree_util.tree_map(lambda a: a[0], self.members.norm)
+
+    @property
+    def size(self) -> int:
+        return int(self.members.norm.x_mean.shape[0])
+
+    def member(self, k: int) -> StripCNN | FingerMLP:
+        return jax.tree_util.tree_map(lambda a: a[k], self.members)
+
+
+def ensemble(members) -> Ensemble:
+    """The Ensemble of a sequence of regressors of one kind and shape (each a StripCNN or FingerMLP)."""
+    members = list(members)
+    kinds = {type(m) for m in members}
+    if not members or len(kinds) != 1 or not kinds <= {StripCNN, FingerMLP}:
+        raise ValueError(f"ensemble: needs one or more StripCNN or FingerMLP of one kind, got "
+                         f"{[type(m).__name__ for m in members]}")
+    shapes = {tuple(np.shape(a) for a in jax.tree_util.tree_leaves(m)) for m in members}
+    if len(shapes) != 1:
+        raise ValueError("ensemble: the members' layer shapes differ")
+    return Ensemble(jax.tree_util.tree_map(lambda *a: jnp.stack(a), *members))
 
 
 def identity_normalisation(n_seg: int, n_out: int) -> Normalisation:
@@ -245,22 +283,32 @@ def _finger_features(p: FingerMLP, z, key, train):
     return z
 
 
-def output_layer(params: StripCNN | FingerMLP) -> Dense:
-    """The regressor's last (linear) layer: targets = y_mean + y_std * (features @ w + b)."""
+def output_layer(params: StripCNN | FingerMLP | Ensemble) -> Dense:
+    """The regressor's last (linear) layer: targets = y_mean + y_std * (features @ w + b). An
+    Ensemble's: its members' stacked along the features, (K n_features, n_out), over K (the mean)."""
+    if isinstance(params, Ensemble):
+        last = output_layer(params.members)
+        k, n_feat, n_out = last.w.shape
+        return Dense(last.w.reshape(k * n_feat, n_out) / k, jnp.mean(last.b, axis=0))
     return params.out if isinstance(params, StripCNN) else params.layers[-1]
 
 
-def features(params: StripCNN | FingerMLP, x) -> jax.Array:
+def features(params: StripCNN | FingerMLP | Ensemble, x) -> jax.Array:
     """The inputs (batch, n_features) of the output layer for resistances x (as for `apply`),
     dropout off: the part of the regressor the diagnosis holds fixed while it refits the
-    output layer."""
+    output layer. An Ensemble's: its members' side by side, (batch, K n_features)."""
     _check_input(params, x)
+    if isinstance(params, Ensemble):
+        H = jax.vmap(lambda p: features(p, x))(params.members)  # (K, batch, n_features)
+        return jnp.moveaxis(H, 0, 1).reshape(x.shape[0], -1)
     norm = jax.tree_util.tree_map(jax.lax.stop_gradient, params.norm)
     forward = _strip_features if isinstance(params, StripCNN) else _finger_features
     return forward(params, _standardise(norm, x), None, False)
 
 
 def _check_input(params, x):
+    if isinstance(params, Ensemble):
+        return _check_input(params.member(0), x)
     n_seg = params.norm.x_mean.shape[0]
     if isinstance(params, StripCNN):
         kt, ks = _KERNEL
@@ -270,23 +318,27 @@ def _check_input(params, x):
     elif isinstance(params, FingerMLP):
         want = (n_seg,)
     else:
-        raise TypeError(f"apply: params must be a StripCNN or a FingerMLP, got {type(params).__name__}")
+        raise TypeError(f"apply: params must be a StripCNN, a FingerMLP or an Ensemble, got {type(params).__name__}")
     if x.ndim != len(want) + 1 or x.shape[1:] != want:
         raise ValueError(f"apply: {type(params).__name__} expects x of shape (batch, *{want}), got {x.shape}")
 
 
 @partial(jax.jit, static_argnames="train")  # compiled once per shape; inlined when called under jit
-def apply(params: StripCNN | FingerMLP, x, *, key=None, train: bool = False) -> jax.Array:
+def apply(params: StripCNN | FingerMLP | Ensemble, x, *, key=None, train: bool = False) -> jax.Array:
     """Predicted shape targets from resistances; the one entry point for both regressors.
 
     params: a StripCNN (x: (batch, window, n_seg), the last `window` resistance vectors, oldest
-      first; see `windows`) or a FingerMLP (x: (batch, n_seg), the current resistances) [ohm].
+      first; see `windows`) or a FingerMLP (x: (batch, n_seg), the current resistances) [ohm], or
+      an Ensemble of either (the mean of its members' outputs; dropout drawn per member).
     key: PRNG key for dropout, needed when train=True; train: dropout on (training) or off.
     Returns (batch, n_out) targets in SI: strip orientations [rad], finger (x, z) positions [m].
     """
     _check_input(params, x)
     if train and key is None:
         raise ValueError("apply: train=True needs a PRNG key for dropout")
+    if isinstance(params, Ensemble):
+        keys = jax.random.split(key if train else jax.random.PRNGKey(0), params.size)
+        return jnp.mean(jax.vmap(lambda p, k: apply(p, x, key=k, train=train))(params.members, keys), axis=0)
     norm = jax.tree_util.tree_map(jax.lax.stop_gradient, params.norm)  # data, not a weight
     z = _standardise(norm, x)
     forward = _strip_features if isinstance(params, StripCNN) else _finger_features
@@ -294,16 +346,18 @@ def apply(params: StripCNN | FingerMLP, x, *, key=None, train: bool = False) -> 
     return norm.y_mean + norm.y_std * (forward(params, z, key, train) @ last.w + last.b)
 
 
-def mse_loss(params: StripCNN | FingerMLP, x, y, key=None, train: bool = False) -> jax.Array:
+def mse_loss(params: StripCNN | FingerMLP | Ensemble, x, y, key=None, train: bool = False) -> jax.Array:
     """Mean squared error in normalised target units [-]: mean over batch and components of
     ((apply(params, x) - y) / y_std)^2. x as for `apply`, y (batch, n_out) SI targets."""
     r = (apply(params, x, key=key, train=train) - y) / jax.lax.stop_gradient(params.norm.y_std)
     return jnp.mean(r ** 2)
 
 
-def fit(params: StripCNN | FingerMLP, x, y, steps: int, lr: float, batch: int, key,
-        progress: bool = False) -> tuple[StripCNN | FingerMLP, np.ndarray]:
-    """Train with adam on minibatches (dropout on); pure and deterministic given `key`.
+def fit(params: StripCNN | FingerMLP | Ensemble, x, y, steps: int, lr: float, batch: int, key,
+        progress: bool = False) -> tuple[StripCNN | FingerMLP | Ensemble, np.ndarray]:
+    """Train with adam on minibatches (dropout on); pure and deterministic given `key`. An
+    Ensemble's members are trained one by one, each on its own loss, with keys split from `key`
+    (the history is their mean).
 
     Minibatches: epochs of a fresh random permutation of the n samples, n // batch full batches each
     (the remainder differs between epochs, so no sample is left out for long). The normalisation in
@@ -314,6 +368,10 @@ def fit(params: StripCNN | FingerMLP, x, y, steps: int, lr: float, batch: int, k
     Raises ValueError, never returns NaN weights: on non-finite samples (before training, naming
     them) and on a non-finite training loss (the step size diverged; naming the first step).
     """
+    if isinstance(params, Ensemble):  # members trained apart (one jointly trained mean is one wide net)
+        fitted = [fit(params.member(k), x, y, steps, lr, batch, kk, progress)
+                  for k, kk in enumerate(jax.random.split(key, params.size))]
+        return ensemble([p for p, _ in fitted]), np.mean([h for _, h in fitted], axis=0)
     x, y = jnp.asarray(x), jnp.asarray(y)
     n = x.shape[0]
     if y.shape[0] != n:

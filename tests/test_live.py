@@ -15,6 +15,7 @@ from calibration import dataset as ds
 from calibration import identify as idf
 from calibration import journal as jn
 from calibration import live as lv
+from calibration import regressors as rg
 from calibration import tracker as tr
 from calibration.board import BoardReader, Sample
 from experiments.lab.board import BoardEmulator, Fault
@@ -43,6 +44,15 @@ def test_a_calibration_file_round_trips_and_refuses_another_device(strip_live, t
     for a, b in zip(jax.tree_util.tree_leaves(reg), jax.tree_util.tree_leaves(reg2)):
         np.testing.assert_array_equal(a, b)
     assert float(mp2.log_E) == float(mp.log_E) and meta["n_seg"] == 8
+    assert isinstance(reg2, rg.Ensemble) and meta["members"] == reg2.size == idf.REGRESSOR_MEMBERS
+    # a file of one network (as written before the ensembles: no "members" in its metadata) loads as one
+    one = idf.save_calibration(tmp_path / "one.npz", data.device, reg.member(0), mp)
+    meta_one, arrays = idf.read_checkpoint(one)
+    del meta_one["members"]
+    idf.write_checkpoint(tmp_path / "old.npz", meta_one, arrays)
+    old, _, _ = idf.load_calibration(tmp_path / "old.npz", data.device)
+    assert isinstance(old, rg.StripCNN)
+    np.testing.assert_array_equal(rg.apply(old, data.X["test"][:5]), rg.apply(reg.member(0), data.X["test"][:5]))
     from fem_jax import devices as dv
     with pytest.raises(idf.CheckpointError, match="not of 'finger'"):
         idf.load_calibration(path, dv.load("finger"))

@@ -204,3 +204,43 @@ def test_windows_shape_and_alignment():
         rg.windows(R, 11)
     with pytest.raises(ValueError):
         rg.windows(R[0], 2)
+
+
+def test_an_ensemble_is_the_mean_of_its_members_and_one_linear_network(finger, strip):
+    """apply averages the members; features side by side with the stacked output layer give the
+    same targets (the diagnosis' profile relies on it); the loss gradient matches central
+    differences along a random direction of every member's weights."""
+    for params, x, y in (finger, strip):
+        members = [params] + [jax.tree_util.tree_map(lambda a, k=k: a * (1.0 + 0.1 * k), params)._replace(norm=params.norm)
+                              for k in (1, 2)]
+        ens = rg.ensemble(members)
+        want = np.mean([rg.apply(m, x[:9]) for m in members], axis=0)
+        np.testing.assert_allclose(rg.apply(ens, x[:9]), want, rtol=1e-12, atol=1e-15)
+        last, H = rg.output_layer(ens), rg.features(ens, x[:9])
+        assert H.shape == (9, 3 * rg.features(params, x[:9]).shape[1])
+        np.testing.assert_allclose(ens.norm.y_mean + ens.norm.y_std * (H @ last.w + last.b), want, rtol=1e-12, atol=1e-15)
+        assert rg.apply(ens, x[:9], key=jax.random.PRNGKey(3), train=True).shape == want.shape
+        loss = jax.jit(lambda p, x=x, y=y: rg.mse_loss(p, x[:32], y[:32]))
+        g = jax.grad(loss)(ens)
+        rng = np.random.default_rng(4)
+        v = rg.Ensemble(jax.tree_util.tree_map(lambda a: rng.normal(size=a.shape), ens.members)
+                        ._replace(norm=jax.tree_util.tree_map(jnp.zeros_like, ens.members.norm)))
+        step = lambda s, v=v, ens=ens: jax.tree_util.tree_map(lambda a, b: a + s * b, ens, v)  # noqa: E731
+        h = 1e-6
+        fd = (loss(step(h)) - loss(step(-h))) / (2 * h)
+        ad = sum(np.vdot(a, b) for a, b in zip(jax.tree_util.tree_leaves(g), jax.tree_util.tree_leaves(v)))
+        assert abs(ad - fd) <= 1e-6 * abs(fd), (ad, fd)
+    with pytest.raises(ValueError, match="one kind"):
+        rg.ensemble([finger[0], strip[0]])
+
+
+def test_an_ensemble_fit_trains_each_member_on_its_own(finger):
+    params, x, y = finger
+    ens = rg.ensemble([params, jax.tree_util.tree_map(lambda a: -a, params)._replace(norm=params.norm)])
+    fitted, hist = rg.fit(ens, x, y, steps=20, lr=1e-2, batch=32, key=jax.random.PRNGKey(6))
+    alone = [rg.fit(ens.member(k), x, y, steps=20, lr=1e-2, batch=32, key=kk)
+             for k, kk in enumerate(jax.random.split(jax.random.PRNGKey(6), 2))]
+    for k, (p, h) in enumerate(alone):
+        for a, b in zip(jax.tree_util.tree_leaves(fitted.member(k)), jax.tree_util.tree_leaves(p)):
+            np.testing.assert_array_equal(a, b)
+    np.testing.assert_allclose(hist, np.mean([h for _, h in alone], axis=0))
