@@ -1052,10 +1052,22 @@ def _deflection(s: Session, rows):
     return np.linalg.norm(m - rest, axis=-1).max(axis=1)
 
 
+def _outside_training_range(ctx: Context, s: Session) -> np.ndarray:
+    """(n_v,) frames of session s with a regressor input whose readings leave, in any segment,
+    the range the regressor was trained on (its training sessions' readings at phi = 0)."""
+    phi0 = jnp.zeros(ctx.lay.size)
+    seen = np.concatenate([np.log(np.asarray(readings(ctx.lay, phi0, ctx.sessions[n], ctx.spread)))
+                           for n in ("train", "sweep") if n in ctx.sessions])
+    x = np.log(np.asarray(readings(ctx.lay, phi0, s, ctx.spread)))[s.rows]
+    return np.any((x < seen.min(0)) | (x > seen.max(0)), axis=1)
+
+
 def slices(ctx: Context, name: str) -> dict:
     """Named boolean frame masks of session `name`'s frames with a regressor input: phase
     (loading / unloading by the sign of the deflection's rate), rate terciles, time thirds,
-    zero load, and (where recorded) pressure and force terciles."""
+    zero load, (where recorded) pressure and force terciles, and coverage: inside or outside
+    the readings' training range (there the regressor extrapolates: a gap that gathers there is
+    the training data's reach, not an unmodelled effect)."""
     s = ctx.sessions[name]
     rows = s.rows
     t = np.asarray(s.t)[rows]
@@ -1066,7 +1078,8 @@ def slices(ctx: Context, name: str) -> dict:
     out["rate"] = {"slow": np.abs(rate) <= q[0], "medium": (np.abs(rate) > q[0]) & (np.abs(rate) <= q[1]),
                    "fast": np.abs(rate) > q[1]}
     edges = np.linspace(t[0], t[-1], 4)
-    out["time"] = {f"{a - t[0]:.0f}-{b - t[0]:.0f} s": (t >= a) & (t <= b) for a, b in zip(edges[:-1], edges[1:])}
+    third = np.minimum(np.searchsorted(edges, t, side="right") - 1, 2)   # a frame on an edge: the later third
+    out["time"] = {f"{a - t[0]:.0f}-{b - t[0]:.0f} s": third == k for k, (a, b) in enumerate(zip(edges[:-1], edges[1:]))}
     if ctx.est.moving_contact:
         F = np.interp(t, np.asarray(s.force_t), np.asarray(s.force)) if s.force.size else np.zeros_like(t)
         zero = F <= idf.CONTACT_N
@@ -1079,6 +1092,8 @@ def slices(ctx: Context, name: str) -> dict:
     else:
         zero = defl <= 0.1 * defl.max()
     out["load"] = {"zero load": zero, "loaded": ~zero}
+    outside = _outside_training_range(ctx, s)
+    out["coverage"] = {"inside training range": ~outside, "outside training range": outside}
     return out
 
 

@@ -55,7 +55,8 @@ def location(doc, none_doc) -> str | None:
     largest spread (max - min) of the slices' excess shares, minus the no-effect's."""
     best, out = -np.inf, None
     for dim in doc["where"]["base"]:
-        if dim in ("path", "force_share") or dim not in none_doc["where"]["base"]:
+        # coverage is where the data reach, not where an effect acts: no effect's expected dimension
+        if dim in ("path", "force_share", "coverage") or dim not in none_doc["where"]["base"]:
             continue
         a, b = _dimension_spread(doc["where"]["base"], dim), _dimension_spread(none_doc["where"]["base"], dim)
         if a.shape != b.shape:

@@ -60,26 +60,27 @@ def _tight(ctx, alts=None):
     return dataclasses.replace(ctx, red=retol(ctx.red), alts={k: (e, retol(r)) for k, (e, r) in (alts or ctx.alts).items()})
 
 
-def _gradient_check(ctx, point, e, rtol):
-    """u . e (u = sum J^T r at point) against the central difference of 1/2 sum |r|^2 along e,
-    on the frames estimated at the point and at both ends."""
+def _gradient_check(ctx, point, directions, rtol):
+    """u . e (u = sum J^T r at point) against the central difference of 1/2 sum |r|^2 along each
+    direction e, on the frames estimated at the point and at both ends."""
     ev = dg.evaluate(ctx, point, ctx.nuisance0, "val")
-    plus, minus = (dg.evaluate(ctx, point + sg * e, ctx.nuisance0, "val", jacobian=False) for sg in (1, -1))
-    m = ev.ok & plus.ok & minus.ok
-    assert m.sum() > 0.9 * len(m)   # (at 2 deg of tilt every strip frame failed before the settled predictors)
-    u = np.einsum("ndp,nd->p", ev.J[m], ev.r[m])
-    fd = 0.25 * (np.sum(plus.r[m] ** 2) - np.sum(minus.r[m] ** 2))
-    cols = np.flatnonzero(e)
-    assert abs(float(u @ e) - fd) <= rtol * max(abs(fd), 1e-3 * float(np.abs(u[cols] * e[cols]).sum())), (u @ e, fd)
+    for e in directions:
+        plus, minus = (dg.evaluate(ctx, point + sg * e, ctx.nuisance0, "val", jacobian=False) for sg in (1, -1))
+        m = ev.ok & plus.ok & minus.ok
+        assert m.sum() > 0.9 * len(m)   # (at 2 deg of tilt every strip frame failed before the settled predictors)
+        u = np.einsum("ndp,nd->p", ev.J[m], ev.r[m])
+        fd = 0.25 * (np.sum(plus.r[m] ** 2) - np.sum(minus.r[m] ** 2))
+        assert abs(float(u @ e) - fd) <= rtol * abs(fd), (u @ e, fd, np.flatnonzero(e))
 
 
-# Measured with converged estimates: the derivative agrees to ~1e-7 in the marker offsets, ~1e-4
-# in the drift rate, ~6e-4 in the tilt and 1.7e-3 along the mixed direction below, whose largest
-# term is the hysteresis width (a play operator: piecewise linear in its switching times, which
-# the differences' steps move); not yet explained further (CHANGELOG). Until now the check held only
-# vacuously (at its 2 deg of tilt no frame converged); at 5e-3 it still fails for a wrong factor,
-# sign or missing term in any kind of parameter
-GRADIENT_RTOL = 5e-3
+# The steps, from a sweep of each parameter's step (CHANGELOG). With a hysteresis width on, every
+# parameter that reaches the readings goes through the play operator, whose output is piecewise
+# linear in its switching steps: the loss has kinks ~1e-7 apart (relative), so a difference over
+# 1e-4 of a parameter crosses some and is off by ~2e-3 (1e-3: ~2e-2; 1e-2: ~1e-1) while one over
+# 1e-5 crosses none and agrees to <= 8e-7. The tilt is smooth but moves the loss ~1e6 times less
+# than they do: below 1e-3 of it the estimates' convergence noise dominates (1e-2: 3e-6).
+READING_STEP, TILT_STEP = 1e-5, 1e-2
+GRADIENT_RTOL = 1e-5
 
 
 def test_score_gradient_matches_central_differences(strip_ctx):
@@ -95,16 +96,35 @@ def test_score_gradient_matches_central_differences(strip_ctx):
         phi[sl[name]] = v
     phi[sl["marker_offsets"]] = 2e-5 * np.cos(np.arange(sl["marker_offsets"].stop - sl["marker_offsets"].start))
     cols = [sl["sensor_hysteresis"].start, sl["sensor_drift"].start, sl["sensor_drift"].start + 1,
-            sl["sensor_coupling"].start, sl["time_offset"].start, sl["marker_offsets"].start + 3, sl["gravity"].start]
-    # central differences along two random directions over every kind of parameter at once, each
-    # component's step scaled to it: a wrong derivative in any one of them shows in both (unless it
-    # cancels against another's for these random signs), at a third of the cost of one per column
+            sl["sensor_coupling"].start, sl["time_offset"].start, sl["marker_offsets"].start + 3]
+    # central differences along each column at its own step (moved together, the sensor's steps
+    # add up in the readings and cross a kink of the play: 1.1e-5 measured along a random mix)
     ctx = _tight(ctx)
-    rng = np.random.default_rng(0)
-    for _ in range(2):
+    directions = []
+    for c in cols:
         e = np.zeros_like(phi)
-        e[cols] = 1e-4 * np.maximum(np.abs(phi[cols]), 1e-3) * rng.choice([-1.0, 1.0], len(cols)) * rng.uniform(0.5, 1.5, len(cols))
-        _gradient_check(ctx, phi, e, GRADIENT_RTOL)
+        e[c] = READING_STEP * max(abs(phi[c]), 1e-3)
+        directions.append(e)
+    tilt = np.zeros_like(phi)
+    tilt[sl["gravity"].start] = TILT_STEP * phi[sl["gravity"].start]
+    _gradient_check(ctx, phi, directions + [tilt], GRADIENT_RTOL)
+
+
+def test_where_slices_partition_the_frames_and_coverage_marks_extrapolation(strip_ctx):
+    """Every dimension of "where" puts each frame in exactly one slice; no training frame lies
+    outside the training range, and readings far above it are all outside."""
+    import dataclasses
+    *_, ctx = strip_ctx
+    for name in ("train", "test"):
+        n = len(ctx.sessions[name].rows)
+        for dim, groups in dg.slices(ctx, name).items():
+            counts = sum(m.astype(int) for m in groups.values())
+            assert counts.shape == (n,) and np.all(counts == 1), dim
+    assert not dg.slices(ctx, "train")["coverage"]["outside training range"].any()
+    test = ctx.sessions["test"]
+    assert not dg.slices(ctx, "test")["coverage"]["outside training range"].all()
+    hot = dataclasses.replace(ctx, sessions={**ctx.sessions, "test": test._replace(sensor_R=3.0 * test.sensor_R)})
+    assert dg.slices(hot, "test")["coverage"]["outside training range"].all()
 
 
 def test_mesh_blend_is_the_base_at_zero_and_its_gradient_is_exact(strip_ctx):
@@ -134,11 +154,14 @@ def test_mesh_blend_is_the_base_at_zero_and_its_gradient_is_exact(strip_ctx):
     blend = _tight(blend)
     moved = np.zeros(blend.lay.size)
     moved[[w_col, sl["sensor_hysteresis"].start, sl["gravity"].start]] = [0.3, 0.02, 2.0]
-    for point, cols, step in ((phi0, [w_col], [1e-3]),
-                              (moved, [w_col, sl["sensor_hysteresis"].start, sl["gravity"].start], [1e-3, 2e-6, 2e-4])):
-        e = np.zeros_like(point)
-        e[cols] = step
-        _gradient_check(blend, point, e, GRADIENT_RTOL)
+    def along(cols, steps):
+        e = np.zeros(blend.lay.size)
+        e[cols] = steps
+        return e
+    _gradient_check(blend, phi0, [along([w_col], 1e-3)], GRADIENT_RTOL)
+    hyst, tilt = sl["sensor_hysteresis"].start, sl["gravity"].start
+    _gradient_check(blend, moved, [along([w_col, hyst], [1e-3, READING_STEP * 0.02]), along([tilt], TILT_STEP * 2.0)],
+                    GRADIENT_RTOL)
 
 
 @pytest.fixture(scope="module")
