@@ -836,10 +836,15 @@ def fit(evaluate_fn, phi0, nuisance0, free_cols, nonneg_cols, name: str, mask, f
     """Gauss-Newton (Levenberg-damped) on the parameters free_cols of phi, and the nuisance if
     fit_nuisance, minimising 1/2 sum |r|^2 over the masked frames of session `name`;
     nonneg_cols are clipped at 0. evaluate_fn(phi, nuisance, name) -> Evaluation (e.g.
-    `evaluate` bound to a context, weighted). Returns (phi, nuisance, last Evaluation)."""
+    `evaluate` bound to a context, weighted). Returns (phi, nuisance, last Evaluation).
+
+    A trial point is compared with the current one on the frames both estimate, and may leave
+    at most MAX_LOST of the masked frames unestimated in all: a frame whose targets the body
+    cannot reach under the trial (e.g. shape targets shifted by large marker offsets) is not
+    an estimate, and refusing every step that loses one stalled the fit at its start (0.6 mm
+    offsets, 92 of 577 frames lost at the first full step, fitted as 2e-7 m)."""
     phi, nu = np.array(phi0, float), np.array(nuisance0, float)
     ev = evaluate_fn(phi, nu, name)
-    cost = 0.5 * np.sum(ev.r[mask & ev.ok] ** 2)
     damp = 1e-3
     for it in range(FIT_ITERS):
         m = mask & ev.ok
@@ -857,14 +862,17 @@ def fit(evaluate_fn, phi0, nuisance0, free_cols, nonneg_cols, name: str, mask, f
             if fit_nuisance:
                 trial_nu += step[len(free_cols):]
             ev_t = evaluate_fn(trial, trial_nu, name, jacobian=False)
-            c = 0.5 * np.sum(ev_t.r[mask & ev_t.ok] ** 2) if np.all(ev_t.ok[mask]) else np.inf
-            if c <= cost or damp > 1e6:
+            both = m & ev_t.ok
+            kept = (mask & ~ev_t.ok).sum() <= MAX_LOST * mask.sum() and both.any()
+            c_trial = float(np.mean(ev_t.r[both] ** 2)) if kept else np.inf
+            c_here = float(np.mean(ev.r[both] ** 2)) if kept else 0.0
+            if c_trial <= c_here or damp > 1e6:
                 break
             damp *= 10
-        if c > cost:
+        if c_trial > c_here:
             break
-        converged = cost - c < 1e-6 * cost
-        phi, nu, cost, damp = trial, trial_nu, c, max(damp / 10, 1e-6)
+        converged = c_here - c_trial < 1e-6 * c_here
+        phi, nu, damp = trial, trial_nu, max(damp / 10, 1e-6)
         ev = evaluate_fn(phi, nu, name)
         if converged:
             break
@@ -968,8 +976,12 @@ def diagnose(ctx: Context, fit_split: str = "val", held_out: str = "test", progr
         screens = {}
         for c in remaining:
             P = st[on[c.name]]
+            # the effects already named are fitted: their parameters are nuisance of the next
+            # screens (a fit stopped short of its optimum, at the frames it may lose, would
+            # otherwise pass every candidate that correlates with what it left)
+            extra = ([P["shape_error"]] if c.present_at_rest else []) + [P["ev_fit"].J[..., cols[n]] for n in selected]
             sc = score_test(P["ev_fit"], cols[c.name], t_fit, c.nonnegative, P["mask_fit"],
-                            extra_nuisance=P["shape_error"] if c.present_at_rest else None)
+                            extra_nuisance=np.concatenate(extra, -1) if extra else None)
             screens[c.name] = sc
             verdict = "absent" if _inside_relevance(c, sc.phi_hat, sc.cov) else "not_detectable"
             findings[c.name] = Finding(c.name, verdict, sc.p_value, sc.statistic, None,
@@ -1016,6 +1028,8 @@ def diagnose(ctx: Context, fit_split: str = "val", held_out: str = "test", progr
                 P["ev_fit"] = P["ev_of"](phi, nu, fit_split)
                 P["ev_out"] = P["ev_of"](phi, nu, held_out, jacobian=False)
             P["gap"] = mean_square(P["ev_out"], P["mask_out"] & P["ev_out"].ok)
+            # a frame the extended model no longer estimates has no residual to screen
+            P["mask_fit"] = P["mask_fit"] & P["ev_fit"].ok
     order = {"present": 0, "not_detectable": 1, "absent": 2}
     ranking = sorted(findings.values(), key=lambda f: (order[f.verdict],
                                                        selected.index(f.effect) if f.effect in selected else 0,

@@ -172,6 +172,16 @@ def blind_runs(root: Path, rigs, out: Path, reg_seeds: int, cache: Path, extras=
     return runs, contexts
 
 
+def _members(calibration: Path) -> int | None:
+    """The regressor members of a run's calibration file (1: one network, from before the
+    ensembles), None where it is missing or unreadable."""
+    from calibration import identify as idf
+    try:
+        return int(idf.read_checkpoint(calibration)[0].get("members", 1))
+    except (OSError, idf.CheckpointError):
+        return None
+
+
 def score(root: Path, runs: dict, out: Path, contexts: dict, cache: Path, discretisation: bool = True) -> dict:
     """Step 2: the truth opened, the figures of the module docstring."""
     from calibration import diagnosis as dg
@@ -204,6 +214,7 @@ def score(root: Path, runs: dict, out: Path, contexts: dict, cache: Path, discre
                    "contribution": contribution, "sigma_none": sigma,
                    "detectable": bool(true not in ("none", "several") and contribution > 3 * sigma),
                    "candidates_tested": len(doc["ranking"]),
+                   "regressor_members": _members(out / n / "calibration.npz"),
                    # not modelled, or no stream shows it here (viscoelasticity without a force)
                    "untested": true not in ("none", "several") and true not in {f["effect"] for f in doc["ranking"]}}
             if true == "several":
@@ -251,6 +262,9 @@ def score(root: Path, runs: dict, out: Path, contexts: dict, cache: Path, discre
         "n_recordings": len(rows),
         "n_detectable": {rig: sum(r["detectable"] for r in rows if r["rig"] == rig) for rig in {r["rig"] for r in rows}},
         "n_untested_effects_recorded": sum(r["untested"] for r in rows),
+        # a rig's runs compare only when calibrated alike
+        "regressor_members": {rig: sorted({r["regressor_members"] for r in rows if r["rig"] == rig}, key=str)
+                              for rig in {r["rig"] for r in rows}},
     }
     return {"summary": summary, "confusion": confusion, "several": several, "rows": rows}
 

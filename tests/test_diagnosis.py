@@ -284,3 +284,22 @@ def test_contact_offset_keeps_the_base_moment():
     t = jnp.arange(4) * 0.1
     cols = np.asarray(dg.force_model(lay, phi, t, x, jnp.stack([F, 2 * F], 1)))
     np.testing.assert_allclose(cols[:, 1], 2 * np.asarray(dg.force_model(lay, phi, t, x, F)), rtol=1e-12)
+
+
+def test_fit_steps_past_frames_it_may_lose_and_no_further():
+    """A linear residual r = J (phi - 1) whose optimum phi = 1 leaves some frames unestimated
+    (not ok beyond phi = 0.5): losing 1 of 100 the fit reaches the optimum, compared on the
+    frames both points estimate; losing 10 (> MAX_LOST) it stops short of them."""
+    n, d = 100, 2
+    J = np.random.default_rng(1).normal(size=(n, d, 1))
+    for lost, want in ((1, 1.0), (10, None)):
+        def evaluate_fn(phi, nu, name, jacobian=True, lost=lost):
+            ok = np.ones(n, bool)
+            ok[:lost] = phi[0] <= 0.5
+            return dg.Evaluation(J[..., 0] * (phi[0] - 1.0), J if jacobian else None, np.zeros((n, d, 0)), ok)
+        phi, _, ev = dg.fit(evaluate_fn, np.zeros(1), np.zeros(0), np.array([0]), np.array([], int), "val",
+                            np.ones(n, bool), False)
+        if want is None:
+            assert 0.0 < phi[0] <= 0.5 and ev.ok.all()
+        else:
+            assert abs(phi[0] - want) < 1e-6 and ev.ok.sum() == n - lost
