@@ -16,13 +16,35 @@ DATA = Path(__file__).resolve().parents[1] / "datasets"
 
 
 @pytest.fixture(scope="module")
-def strip_ctx():
-    """The staged strip calibration of the marker-offset recording with its reduced chain."""
+def strip_chain_cache(tmp_path_factory):
+    """One cache of the strip's reduced chain for the blind runs (as a user's --cache: the strip's
+    E and scale are not identified, so both runs train the same chain)."""
+    return tmp_path_factory.mktemp("strip_chain")
+
+
+@pytest.fixture(scope="module")
+def blind_marker_offsets(tmp_path_factory, strip_chain_cache):
+    """The diagnosis, run as a user runs it on a dataset (experiments.diagnose), on the recording
+    with realistic marker offsets (0.3 mm rms, withheld from it), its file opens watched: (the
+    diagnosis.json dict, the files opened, the output directory, its Context)."""
+    from experiments import diagnose
+
+    out = tmp_path_factory.mktemp("blind_marker_offsets")
+    with file_access() as events:
+        # discretisation left out: the refined mesh's chain trains for minutes (tested below on a coarser one)
+        doc, ctx = diagnose.run(DATA / "strip_marker_offsets", out, progress=False, cache=strip_chain_cache,
+                                discretisation=False)
+    return doc, list(events), out, ctx
+
+
+@pytest.fixture(scope="module")
+def strip_ctx(blind_marker_offsets):
+    """The staged strip calibration of the marker-offset recording with its reduced chain (the
+    blind run's: calibrating it again would cost as much as the run)."""
+    *_, ctx = blind_marker_offsets
     data = idf.prepare(DATA / "strip_marker_offsets")
-    est = ch.make_estimator(data.device)
-    reg, mp, _ = idf.staged_calibration(est, data, jax.random.PRNGKey(0))
-    red = ch.reduced_chain(est, mp)
-    return data, est, red, reg, mp, dg.make_context(est, red, reg, mp, data)
+    mp = ch.ModelParams(*ctx.nuisance0)
+    return data, ctx.est, ctx.red, ctx.reg, mp, ctx
 
 
 def test_every_extension_at_zero_is_the_base_chain(strip_ctx):
@@ -51,13 +73,22 @@ def test_every_extension_at_zero_is_the_base_chain(strip_ctx):
     assert np.abs(dg.evaluate(ctx, phi, ctx.nuisance0, "val", jacobian=False).r - ev_all.r).max() > 0.05
 
 
-def _tight(ctx, alts=None):
+def _thinned(ctx, every=4):
+    """ctx on every `every`-th frame of the fit session: the checks below compare sums over its
+    frames, which fewer frames check as well (the sensor model still runs on the whole stream,
+    so hysteresis and drift keep their history)."""
+    import dataclasses
+    val = ctx.sessions["val"]
+    return dataclasses.replace(ctx, sessions={**ctx.sessions, "val": val._replace(rows=val.rows[::every])})
+
+
+def _tight(ctx):
     """ctx with its chains' estimates converged far below the differences' steps (the default
     stops the Gauss-Newton at 1e-6: its noise alone is ~1e-3 of these differences)."""
     import dataclasses
     tight = lambda sp: dataclasses.replace(sp, gn_rtol=1e-10, newton=sp.newton._replace(rtol=1e-10))
     retol = lambda red: ch.ReducedChain({x: (rm, tight(sp)) for x, (rm, sp) in red.problems.items()}, red.train_s)
-    return dataclasses.replace(ctx, red=retol(ctx.red), alts={k: (e, retol(r)) for k, (e, r) in (alts or ctx.alts).items()})
+    return dataclasses.replace(ctx, red=retol(ctx.red), alts={k: (e, retol(r)) for k, (e, r) in ctx.alts.items()})
 
 
 def _gradient_check(ctx, point, directions, rtol):
@@ -99,7 +130,7 @@ def test_score_gradient_matches_central_differences(strip_ctx):
             sl["sensor_coupling"].start, sl["time_offset"].start, sl["marker_offsets"].start + 3]
     # central differences along each column at its own step (moved together, the sensor's steps
     # add up in the readings and cross a kink of the play: 1.1e-5 measured along a random mix)
-    ctx = _tight(ctx)
+    ctx = _tight(_thinned(ctx))
     directions = []
     for c in cols:
         e = np.zeros_like(phi)
@@ -141,6 +172,7 @@ def test_mesh_blend_is_the_base_at_zero_and_its_gradient_is_exact(strip_ctx):
     assert "discretisation" in dg.untested(ctx.lay)   # without a changed model it is untested, not absent
     assert dg.refined_estimator(est).model.static.n_free <= dg.REFINED_MAX_DOFS   # the strip's own: 6,600 DOFs
     sl = blend.lay.slices
+    blend, ctx = _thinned(blend), _thinned(ctx)
     phi0 = np.zeros(blend.lay.size)
     ev_b, ev_0 = dg.evaluate(blend, phi0, blend.nuisance0, "val"), dg.evaluate(ctx, np.zeros(ctx.lay.size), ctx.nuisance0, "val")
     ok = ev_b.ok
@@ -164,31 +196,18 @@ def test_mesh_blend_is_the_base_at_zero_and_its_gradient_is_exact(strip_ctx):
                     GRADIENT_RTOL)
 
 
-@pytest.fixture(scope="module")
-def strip_chain_cache(tmp_path_factory):
-    """One cache of the strip's reduced chain for the blind runs (as a user's --cache: the strip's
-    E and scale are not identified, so both runs train the same chain)."""
-    return tmp_path_factory.mktemp("strip_chain")
-
-
-def test_blind_strip_marker_offsets_no_wrong_cause_and_never_reads_truth(tmp_path, strip_chain_cache):
-    """The diagnosis, run as a user runs it on a dataset (experiments.diagnose), on the recording
-    with realistic marker offsets (0.3 mm rms, withheld from it): it opens no truth file, and it
-    names no other cause -- the offsets are present or not detectable at this noise level (the
-    20 s sessions give 10 blocks; README: what the bundled recordings allow)."""
-    from experiments import diagnose
-
-    with file_access() as events:
-        # discretisation left out: the refined mesh's chain trains for minutes (tested above on a coarser one)
-        doc, _ = diagnose.run(DATA / "strip_marker_offsets", tmp_path / "out", progress=False, cache=strip_chain_cache,
-                              discretisation=False)
+def test_blind_strip_marker_offsets_no_wrong_cause_and_never_reads_truth(blind_marker_offsets):
+    """The blind run on the marker-offset recording opens no truth file, and it names no other
+    cause -- the offsets are present or not detectable at this noise level (the 20 s sessions
+    give 10 blocks; README: what the bundled recordings allow)."""
+    doc, events, out, _ = blind_marker_offsets
     assert not [e for e in events if "truth.json" in e[1]]
     assert any(p.endswith("sensor.npz") for _, p in events)
     assert {f["effect"] for f in doc["ranking"] if f["verdict"] == "present"} <= {"marker_offsets"}
     assert {f["effect"] for f in doc["ranking"]} == {c.name for c in dg.candidates(("sensor",), 11)}
     assert all(f["verdict"] in ("present", "not_detectable", "absent") for f in doc["ranking"])
     for name in ("diagnosis.json", "report.md", "diagnosis.png", "calibration.npz"):
-        assert (tmp_path / "out" / name).exists()
+        assert (out / name).exists()
 
 
 def test_blind_strip_no_effect_names_nothing(tmp_path, strip_chain_cache):

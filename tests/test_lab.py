@@ -268,7 +268,7 @@ def test_the_twin_is_not_the_estimator(body):
     from experiments.finger_design import USABLE_SWEEP
     from experiments.lab import fidelity
 
-    out = fidelity.twin_vs_estimator(body)
+    out = fidelity.twin_vs_estimator(body, moduli=("truth_E",))
     assert out["tip_gap_m_truth_E"] > USABLE_SWEEP, out
 
 

@@ -44,9 +44,10 @@ def _strip_force(x, E):
     return 0.3 * g.length * 6 * EI / (x ** 2 * (3 * g.length - x))
 
 
-def twin_vs_estimator(body: str) -> dict:
+def twin_vs_estimator(body: str, moduli: tuple = ("truth_E", "estimator_default_E")) -> dict:
     """The twin of `body` (a shipped device id, twin.BODIES) against the estimator's model of
-    it at the body's largest protocol load (LARGEST)."""
+    it at the body's largest protocol load (LARGEST), the estimator at each of `moduli`: the
+    twin's true modulus ("truth_E") and the device file's ("estimator_default_E")."""
     rig = next(r for r, bodies in tw.BODIES.items() if body in bodies)
     truth = tw.TwinTruth(rig, **tw.TRUTH_DEFAULTS[rig], body=body)
     twin = tw.build_twin(truth)
@@ -67,7 +68,7 @@ def twin_vs_estimator(body: str) -> dict:
            "load": {"x_m": float(load["x"]), "force_n": float(force), "pressure_pa": float(load["pressure"])},
            "tip_displacement_twin_m": float(np.linalg.norm(tip_twin - twin.markers[-1]))}
     length = float(np.max(np.asarray(model.nodes)[:, 0]))
-    for label, E in (("truth_E", truth.E), ("estimator_default_E", dev.material.E)):
+    for label, E in ((m, {"truth_E": truth.E, "estimator_default_E": dev.material.E}[m]) for m in moduli):
         p = dv.device_params(model, dev, E=E, pressure=load["pressure"], forces=f)
         r = equilibrium(model, p)
         if not bool(r.converged):
