@@ -1,8 +1,8 @@
 """The gap diagnosis (calibration/diagnosis.py): extensions at zero are the base chain, the score's
 gradient is the loss' gradient (central differences, float64), a blind strip case, no truth file."""
+import dataclasses
 from pathlib import Path
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -77,7 +77,6 @@ def _thinned(ctx, every=4):
     """ctx on every `every`-th frame of the fit session: the checks below compare sums over its
     frames, which fewer frames check as well (the sensor model still runs on the whole stream,
     so hysteresis and drift keep their history)."""
-    import dataclasses
     val = ctx.sessions["val"]
     return dataclasses.replace(ctx, sessions={**ctx.sessions, "val": val._replace(rows=val.rows[::every])})
 
@@ -85,7 +84,6 @@ def _thinned(ctx, every=4):
 def _tight(ctx):
     """ctx with its chains' estimates converged far below the differences' steps (the default
     stops the Gauss-Newton at 1e-6: its noise alone is ~1e-3 of these differences)."""
-    import dataclasses
     tight = lambda sp: dataclasses.replace(sp, gn_rtol=1e-10, newton=sp.newton._replace(rtol=1e-10))
     retol = lambda red: ch.ReducedChain({x: (rm, tight(sp)) for x, (rm, sp) in red.problems.items()}, red.train_s)
     return dataclasses.replace(ctx, red=retol(ctx.red), alts={k: (e, retol(r)) for k, (e, r) in ctx.alts.items()})
@@ -144,7 +142,6 @@ def test_score_gradient_matches_central_differences(strip_ctx):
 def test_where_slices_partition_the_frames_and_coverage_marks_extrapolation(strip_ctx):
     """Every dimension of "where" puts each frame in exactly one slice; no training frame lies
     outside the training range, and readings far above it are all outside."""
-    import dataclasses
     *_, ctx = strip_ctx
     for name in ("train", "test"):
         n = len(ctx.sessions[name].rows)

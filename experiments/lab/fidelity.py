@@ -68,7 +68,9 @@ def twin_vs_estimator(body: str, moduli: tuple = ("truth_E", "estimator_default_
            "load": {"x_m": float(load["x"]), "force_n": float(force), "pressure_pa": float(load["pressure"])},
            "tip_displacement_twin_m": float(np.linalg.norm(tip_twin - twin.markers[-1]))}
     length = float(np.max(np.asarray(model.nodes)[:, 0]))
-    for label, E in ((m, {"truth_E": truth.E, "estimator_default_E": dev.material.E}[m]) for m in moduli):
+    modulus = {"truth_E": truth.E, "estimator_default_E": dev.material.E}
+    for label in moduli:
+        E = modulus[label]
         p = dv.device_params(model, dev, E=E, pressure=load["pressure"], forces=f)
         r = equilibrium(model, p)
         if not bool(r.converged):
