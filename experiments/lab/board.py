@@ -166,6 +166,7 @@ class BoardEmulator:
         t_host0 = time.monotonic() + 0.05
         seq = {"sensor": 0, "pressure": 0}
         jump, pending, faults = 0.0, None, list(self.faults)
+        outage_end = -np.inf  # host time a stall or unplug ended: lines due before it were never sent
         rep, t_first = 0, self.rows[0][0]
         while not self._stop.is_set():
             for t_board, stream, values in self.rows:
@@ -180,7 +181,8 @@ class BoardEmulator:
                         self._stop.wait(f.duration_s)
                         if f.kind == "unplug":
                             self._create()
-                        self.events.append((f.kind, t0, time.monotonic()))
+                        outage_end = time.monotonic()
+                        self.events.append((f.kind, t0, outage_end))
                     elif f.kind == "clock_jump":
                         jump = max(jump + f.size, -t_first)
                         self.events.append((f.kind, time.monotonic(), time.monotonic()))
@@ -193,7 +195,9 @@ class BoardEmulator:
                     break
                 k = seq[stream]
                 seq[stream] += 1
-                if time.monotonic() - due > 0.25:  # a stall or unplug ran past it: never sent
+                # due while the board was stalled or unplugged: never sent. A line that is merely late
+                # (this thread descheduled on a busy host) is still sent: the board's clock never waits.
+                if due < outage_end:
                     continue
                 saturate = pending is not None and pending.kind == "saturated" and stream == "sensor"
                 if saturate:
