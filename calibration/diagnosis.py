@@ -86,6 +86,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.scipy.linalg import cho_factor, cho_solve
 
 from fem_jax import batch as bt
 from fem_jax.estimator import Status
@@ -451,18 +452,44 @@ class Context:
         return self.est.device
 
 
+@jax.custom_jvp
+def _ridge(Ha, Yn, reg):
+    """argmin_M |Ha M - Yn|^2 + sum_j reg_j |M_j|^2: (p, m) for Ha (n, p), Yn (n, m), reg (p,)."""
+    return cho_solve(cho_factor(Ha.T @ Ha + jnp.diag(reg)), Ha.T @ Yn)
+
+
+@_ridge.defjvp
+def _ridge_jvp(primals, tangents):
+    # the normal matrix's tangent dA = dHa^T Ha + Ha^T dHa + diag(dreg) is never formed: only dA M
+    # is needed, a few matrix-vector products (O(n p m) per direction against O(n p^2): the
+    # strip's ensemble has p = 2305 features, so forming dA cost ~20 GFLOP per direction)
+    Ha, Yn, reg = primals
+    dHa, dYn, dreg = tangents
+    cf = cho_factor(Ha.T @ Ha + jnp.diag(reg))
+    M = cho_solve(cf, Ha.T @ Yn)
+    R = Yn - Ha @ M
+    dM = cho_solve(cf, dHa.T @ R + Ha.T @ (dYn - dHa @ M) - dreg[:, None] * M)
+    return M, dM
+
+
 def _profile_solution(H, norm, device, lay: Layout, phi, train: Session) -> jax.Array:
     """Ridge solution M(phi) ((n_feat + 1), m) of the regressor's output layer on the training
-    session, from its features H (one row per frame with a window; norm: the regressor's target
+    session, from its features H (one row per frame of train.rows; norm: the regressor's target
     normalisation) and its camera shapes under phi, in normalised target units (last row: the
     bias)."""
-    H = H[train.rows - (train.t.shape[0] - H.shape[0])]
     Y = nominal_shape_vector(device, camera_markers(lay, phi, train))[train.rows]
     Yn = (Y - norm.y_mean) / norm.y_std
     Ha = jnp.concatenate([H, jnp.ones((H.shape[0], 1))], 1)
     lam = RIDGE * jnp.mean(jnp.sum(H * H, 1))
-    reg = lam * jnp.ones(Ha.shape[1]).at[-1].set(0.0)
-    return jnp.linalg.solve(Ha.T @ Ha + jnp.diag(reg), Ha.T @ Yn)
+    return _ridge(Ha, Yn, lam * jnp.ones(Ha.shape[1]).at[-1].set(0.0))
+
+
+def _features_at(reg, device, lay: Layout, phi, s: Session, spread) -> jax.Array:
+    """The regressor's features (n_v, n_feat) at session s's frames s.rows, from its readings
+    under phi (computed on the whole stream: the sensor model has a history), only the frames
+    asked for passed through the network."""
+    X = idf.regressor_inputs(device, readings(lay, phi, s, spread))
+    return rg.features(reg, X[s.rows - (s.t.shape[0] - X.shape[0])])  # a window ends at its frame
 
 
 def _targets_split(reg, device, lay: Layout, phi_sensor, phi_camera, train: Session, s: Session, spread, M0):
@@ -470,10 +497,9 @@ def _targets_split(reg, device, lay: Layout, phi_sensor, phi_camera, train: Sess
     W0 + M(phi) - M(0), with the readings corrected by phi_sensor and the training session's
     camera shapes by phi_camera (both (P,); the same phi but for the Jacobian's split)."""
     last = rg.output_layer(reg)
-    H_train = rg.features(reg, idf.regressor_inputs(device, readings(lay, phi_sensor, train, spread)))
+    H_train = _features_at(reg, device, lay, phi_sensor, train, spread)
     dM = _profile_solution(H_train, reg.norm, device, lay, phi_camera, train) - M0
-    H = rg.features(reg, idf.regressor_inputs(device, readings(lay, phi_sensor, s, spread)))
-    H = H[s.rows - (s.t.shape[0] - H.shape[0])]  # a window ends at its frame: the strip's first 4 have none
+    H = _features_at(reg, device, lay, phi_sensor, s, spread)
     out = H @ (last.w + dM[:-1]) + last.b + dM[-1]
     return reg.norm.y_mean + reg.norm.y_std * out
 
@@ -540,7 +566,7 @@ def make_context(est, red, reg, mp: ch.ModelParams, data: idf.RigData, cands=Non
     sessions = {s: session(data, s, 1 if s == "train" else stride) for s in data.frames}
     spread = jnp.asarray(np.log(data.frames["train"].resistance).std(axis=0))
     phi0 = jnp.zeros(lay.size)
-    H0 = rg.features(reg, idf.regressor_inputs(data.device, readings(lay, phi0, sessions["train"], spread)))
+    H0 = _features_at(reg, data.device, lay, phi0, sessions["train"], spread)
     M0 = _profile_solution(H0, reg.norm, data.device, lay, phi0, sessions["train"])
     return Context(est, red, reg, jnp.stack([mp.log_E, mp.log_scale]), sessions, lay, spread, M0, alts)
 
