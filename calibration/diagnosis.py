@@ -576,13 +576,19 @@ def make_context(est, red, reg, mp: ch.ModelParams, data: idf.RigData, cands=Non
 @partial(jax.jit, static_argnames=("spec",))
 def _outputs_jvp(rm, spec, params, targets_, known, result, d_params, d_targets, d_known):
     """Force (n,) and markers (n, K, 2) of converged batch estimates `result`, and their
-    derivatives along D tangent directions at once (d_params: Params with leading axis D,
-    d_targets (D, n, m), d_known (D, n, n_known)): vmapped over the directions, so the primal
-    work is done once."""
+    derivatives (D_p + D_i, n) and (D_p + D_i, n, K, 2) along D_p directions in the model's
+    parameters (d_params: Params with leading axis D_p) then D_i directions in the inputs
+    (d_targets (D_i, n, m), d_known (D_i, n, n_known)), each set vmapped (the primal work once).
+    The two sets are separate jvps because a direction that moves no parameter then carries no
+    tangent through the parameters: those would be third derivatives of the energy (the
+    reduced tangent's derivative in E, scale, tilt), paid for every target direction."""
     f = lambda p, t, k: bt.implicit_batch(rm, spec, p, t, k, result)
     lam, mk = f(params, targets_, known)
-    tangent = lambda dp, dt, dk: jax.jvp(f, (params, targets_, known), (dp, dt, dk))[1]
-    dlam, dmk = jax.vmap(tangent)(d_params, d_targets, d_known)
+    along_params = lambda dp: jax.jvp(lambda p: f(p, targets_, known), (params,), (dp,))[1]
+    along_inputs = lambda dt, dk: jax.jvp(lambda t, k: f(params, t, k), (targets_, known), (dt, dk))[1]
+    dlam_p, dmk_p = jax.vmap(along_params)(d_params)
+    dlam_i, dmk_i = jax.vmap(along_inputs)(d_targets, d_known)
+    dlam, dmk = jnp.concatenate([dlam_p, dlam_i]), jnp.concatenate([dmk_p, dmk_i])
     return lam[:, -1], mk[:, :, (0, 2)], dlam[:, :, -1], dmk[:, :, :, (0, 2)]
 
 
@@ -624,9 +630,15 @@ def _chain_outputs(est, red, lay: Layout, phi, nuisance, pad_x, tg, known, dk_al
               any(float(jnp.max(jnp.abs(leaf[..., j]))) > 0 for leaf in jax.tree_util.tree_leaves(dparams))]
     known_dirs = [j for j in range(dk_all.shape[1]) if np.any(dk_all[:, j] != 0)]
     m_t = tg.shape[1]
-    D = (m_t + len(moving) + len(known_dirs)) if jacobian else 0
+    # the directions: the moving parameters' (D_p), then each target component's and the known
+    # values' (D_i); none without a Jacobian
+    D_p = len(moving)
+    D_i = (m_t + len(known_dirs)) if jacobian else 0
     groups = ch.contact_groups(est, red, pad_x, n)
     size = max(len(g) for _, g in groups)
+    sel = np.zeros((D_p, P + 2))
+    sel[np.arange(D_p), moving] = 1.0
+    d_p = jax.tree_util.tree_map(lambda leaf: jnp.tensordot(jnp.asarray(sel), jnp.moveaxis(leaf, -1, 0), 1), dparams)
     for x, g_true in groups:
         # every contact point's frames padded to the largest group's count (repeating its
         # first frame; the copies are dropped): one compilation serves them all
@@ -636,29 +648,24 @@ def _chain_outputs(est, red, lay: Layout, phi, nuisance, pad_x, tg, known, dk_al
         res = bt.estimate_batch(rm, spec, solve_params, tg[g], known[g], check=False)
         ok[g_true] = (np.asarray(res.status) == Status.CONVERGED)[keep]
         ng = len(g)
-        d_t = np.zeros((D, ng, m_t))
-        d_k = np.zeros((D, ng, known.shape[1]))
+        d_t = np.zeros((D_i, ng, m_t))
+        d_k = np.zeros((D_i, ng, known.shape[1]))
         for j in range(m_t if jacobian else 0):
             d_t[j, :, j] = 1.0
-        for i, j in enumerate(known_dirs):
-            d_k[m_t + len(moving) + i, :, 0] = dk_all[g, j]
-        sel = np.zeros((D, P + 2))
-        for i, j in enumerate(moving):
-            sel[m_t + i, j] = 1.0
-        d_p = jax.tree_util.tree_map(lambda leaf: jnp.tensordot(jnp.asarray(sel), jnp.moveaxis(leaf, -1, 0), 1),
-                                     dparams)
+        for i, j in enumerate(known_dirs if jacobian else ()):
+            d_k[m_t + i, :, 0] = dk_all[g, j]
         lam, mk, dl, dm = _outputs_jvp(rm, spec, params, tg[g], known[g], res, d_p, jnp.asarray(d_t),
                                        jnp.asarray(d_k))
         markers[g_true], force_pred[g_true] = np.asarray(mk)[keep], np.asarray(lam)[keep]
         if not jacobian:
             continue
-        col = np.asarray(dm).reshape(D, ng, -1)
+        col = np.asarray(dm).reshape(D_p + D_i, ng, -1)
         col = (np.concatenate([col, np.asarray(dl)[:, :, None]], 2) if force else col)[:, keep]   # (D, n_g, d)
-        dout_dt[g_true] = np.moveaxis(col[:m_t], 0, 2)
+        dout_dt[g_true] = np.moveaxis(col[D_p:D_p + m_t], 0, 2)
         for i, j in enumerate(moving):
-            dout_dp[g_true, :, j] += col[m_t + i]
+            dout_dp[g_true, :, j] += col[i]
         for i, j in enumerate(known_dirs):
-            dout_dp[g_true, :, 2 + j] += col[m_t + len(moving) + i]
+            dout_dp[g_true, :, 2 + j] += col[D_p + m_t + i]
     return markers, force_pred, ok, dout_dt, dout_dp
 
 
