@@ -53,7 +53,10 @@ the nuisance columns projected out of J. Frames at 30 Hz are correlated, so u is
 BLOCK_S block, each parameter studentised by its blocks' spread, and the null distribution is
 that of random sign flips of whole blocks (a 20 s session has 10 blocks: too few for a
 chi-square with an estimated variance); a single non-negative parameter is tested one-sided. A candidate passes the screen at p < ALPHA /
-(number tested), Bonferroni.
+(number tested), Bonferroni. The hysteresis' play has a kink at zero width, where its derivative
+follows each sample's noise rather than the motion: it is screened instead on a fixed grid of
+widths (`grid_test`: the largest studentised loss reduction, its null by the same block flips)
+and fitted from the best of them.
 
 **Two paths.** Sensor-side effects are tested on the whole chain; a mechanical one (gravity,
 stiffening, viscoelasticity, the force sensor's bias), where a force is recorded, on the
@@ -104,6 +107,9 @@ RELAX_TAU_S = 5.0  # [s] the relaxation's time constant (carbon-ink gauges: seco
 GRAVITY = 9.81  # [m/s^2]
 FIT_ITERS = 5  # Gauss-Newton iterations of a candidate's fit
 N_BOOT = 200  # bootstrap resamples of the shares
+# the hysteresis' screen widths [x the segment's log-R spread]: from below the reading's noise (a
+# count per sample is 0.05-0.2 of the strip's spreads) to well past it, geometric
+HYSTERESIS_GRID = (0.025, 0.05, 0.1, 0.2, 0.4)
 MAX_EFFECTS = 4  # forward selection stops after this many present effects
 # a present effect may leave at most 5 % of the held-out frames unestimated (compared on the
 # frames both models estimate): frames at the edge of the reduced model's training box move in
@@ -149,6 +155,7 @@ class Candidate(NamedTuple):
     nonnegative: bool = False
     present_at_rest: bool = False
     mechanical: bool = False   # acts on the mechanics: tested on the MECHANICS path where a force is recorded
+    grid: tuple = ()   # a model with a kink at its null: screened on these values (`grid_test`), not by its score
 
 
 def candidates(streams: tuple, n_markers: int, changed_models: tuple = ()) -> tuple[Candidate, ...]:
@@ -165,7 +172,9 @@ def candidates(streams: tuple, n_markers: int, changed_models: tuple = ()) -> tu
     (`discretisation`: blend weight w toward the refined mesh's chain, relevance 0.1)."""
     streams = tuple(s for s in ("sensor", "pressure", "force") if s in streams)
     out = [
-        Candidate("sensor_hysteresis", ("width",), ("-",), (0.01,), True),
+        # the play's derivative at zero width follows each sample's noise, not the motion: its score
+        # pointed the wrong way even on a recording made with this very model (CHANGELOG session 20)
+        Candidate("sensor_hysteresis", ("width",), ("-",), (0.01,), True, grid=HYSTERESIS_GRID),
         Candidate("sensor_drift", ("relax_amplitude", "drift_per_min"), ("-", "1/min"), (0.02, 0.005)),
         Candidate("sensor_coupling", ("c",), ("-",), (0.01,), True),
         Candidate("time_offset", tuple(f"{s}_s" for s in streams), ("s",) * len(streams), (0.01,) * len(streams)),
@@ -835,11 +844,7 @@ def score_test(ev: Evaluation, cols, t, nonnegative: bool, mask, seed: int = 0, 
     u = U.sum(0)
     V = U.T @ U
     B = len(U)
-    if 2 ** B <= MAX_FLIPS:
-        signs = 1.0 - 2.0 * ((np.arange(2 ** B)[:, None] >> np.arange(B)[None, :]) & 1)
-    else:
-        signs = np.random.default_rng(seed).choice([-1.0, 1.0], size=(MAX_FLIPS, B))
-        signs[0] = 1.0
+    signs = _flips(B, seed)
     one_sided = nonnegative and len(cols) == 1
     null = _studentised(U, signs, one_sided)
     stat = float(_studentised(U, np.ones((1, B)), one_sided)[0])
@@ -847,6 +852,48 @@ def score_test(ev: Evaluation, cols, t, nonnegative: bool, mask, seed: int = 0, 
     H = np.einsum("ndp,ndq->pq", J, J)
     Hinv = np.linalg.pinv(H, rcond=1e-12)
     return Score(u, V, stat, pv, -Hinv @ u, Hinv @ V @ Hinv)
+
+
+def _flips(B: int, seed: int = 0) -> np.ndarray:
+    """Sign flips (F, B) of B blocks: all 2^B of them up to MAX_FLIPS, else MAX_FLIPS random ones
+    (the first: no flip)."""
+    if 2 ** B <= MAX_FLIPS:
+        return 1.0 - 2.0 * ((np.arange(2 ** B)[:, None] >> np.arange(B)[None, :]) & 1)
+    signs = np.random.default_rng(seed).choice([-1.0, 1.0], size=(MAX_FLIPS, B))
+    signs[0] = 1.0
+    return signs
+
+
+def grid_test(evaluate_fn, phi, nuisance, col: int, grid, name: str, ev0: Evaluation, mask, t, seed: int = 0) -> Score:
+    """The screen of a one-parameter candidate whose model has a kink at its null (column col of
+    phi): the fit split's loss lowered by each value of grid, from the evaluation ev0 at phi.
+    Per BLOCK_S block b and grid value g, D_bg = sum over the block's frames (masked, estimated at
+    both) of |r_0|^2 - |r_g|^2; the statistic is the largest over g of sum_b D_bg studentised by
+    its blocks, and its null distribution the same maximum under sign flips of whole blocks (the
+    same flips for every g: the choice of g is paid for). At the null a value away from it can only
+    raise the loss on average, so the test is conservative there. phi_hat: the grid value that
+    lowers the loss most; its interval: the grid values on either side (the screen's resolution),
+    as a covariance. The nuisance and named effects stay where they are."""
+    b = blocks(t)
+    D = []
+    for g in grid:
+        trial = np.array(phi, float)
+        trial[col] = g
+        ev = evaluate_fn(trial, nuisance, name, jacobian=False)
+        both = mask & ev0.ok & ev.ok
+        d = np.where(both, np.sum(ev0.r ** 2, 1) - np.sum(np.where(both[:, None], ev.r, 0.0) ** 2, 1), 0.0)
+        D.append([d[b == k].sum() for k in np.unique(b)])
+    D = np.array(D).T                                                   # (B, G)
+    scale = np.sqrt(np.sum(D ** 2, 0))
+    scale = np.where(scale > 0, scale, 1.0)
+    signs = _flips(len(D), seed)
+    null = np.max(signs @ D / scale, 1)
+    stat = float(np.max(D.sum(0) / scale))
+    best = int(np.argmax(D.sum(0)))
+    edges = (0.0,) + tuple(grid) + (2 * grid[-1],)
+    lo, hi = edges[best], edges[best + 2]
+    return Score(D.sum(0), D.T @ D, stat, float(np.mean(null >= stat - 1e-12)), np.array([grid[best]]),
+                 np.array([[((hi - lo) / (2 * 1.96)) ** 2]]))
 
 
 def weighted(ev: Evaluation, sw) -> Evaluation:
@@ -1013,8 +1060,12 @@ def diagnose(ctx: Context, fit_split: str = "val", held_out: str = "test", progr
             # screens (a fit stopped short of its optimum, at the frames it may lose, would
             # otherwise pass every candidate that correlates with what it left)
             extra = ([P["shape_error"]] if c.present_at_rest else []) + [P["ev_fit"].J[..., cols[n]] for n in selected]
-            sc = score_test(P["ev_fit"], cols[c.name], t_fit, c.nonnegative, P["mask_fit"],
-                            extra_nuisance=np.concatenate(extra, -1) if extra else None)
+            if c.grid:
+                sc = grid_test(P["ev_of"], phi, nu, int(cols[c.name][0]), c.grid, fit_split, P["ev_fit"],
+                               P["mask_fit"], t_fit)
+            else:
+                sc = score_test(P["ev_fit"], cols[c.name], t_fit, c.nonnegative, P["mask_fit"],
+                                extra_nuisance=np.concatenate(extra, -1) if extra else None)
             screens[c.name] = sc
             verdict = "absent" if _inside_relevance(c, sc.phi_hat, sc.cov) else "not_detectable"
             findings[c.name] = Finding(c.name, verdict, sc.p_value, sc.statistic, None,
@@ -1027,7 +1078,10 @@ def diagnose(ctx: Context, fit_split: str = "val", held_out: str = "test", progr
             P = st[on[name]]
             free = np.concatenate([cols[n] for n in selected + [name]])
             say(f"fitting {name} (with {selected or 'nothing else'}) on the {on[name]} path")
-            phi_c, nu_c, ev_c = fit(P["ev_of"], phi, nu, free, np.intersect1d(free, nonneg), fit_split,
+            start = phi.copy()
+            if c.grid:  # from the screen's best grid value: at the kink the Gauss-Newton step points anywhere
+                start[cols[name]] = screens[name].phi_hat
+            phi_c, nu_c, ev_c = fit(P["ev_of"], start, nu, free, np.intersect1d(free, nonneg), fit_split,
                                     P["mask_fit"], fit_nuisance)
             ev_o = P["ev_of"](phi_c, nu_c, held_out, jacobian=False)
             m = P["mask_out"] & ev_o.ok

@@ -235,6 +235,33 @@ def test_score_test_sign_flip_null_is_calibrated():
     assert found / 200 > 0.95
 
 
+def test_grid_screen_pays_for_its_choice_and_finds_a_kinked_effect():
+    """The grid screen of a parameter with a kink at its null. Null: every grid value's residual
+    is block noise of its own, as likely to lower the loss as to raise it -- the screen, its
+    maximum over the five values included, rejects at its level (a test of the chosen value
+    alone would reject ~5 times as often). Effect at a grid value: found, that value picked."""
+    rng = np.random.default_rng(2)
+    n, d, grid = 600, 3, (0.025, 0.05, 0.1, 0.2, 0.4)
+    t = np.arange(n) / 30.0
+    block_noise = lambda: np.repeat(rng.normal(size=(n // 60 + 1, d)), 60, axis=0)[:n] + 0.3 * rng.normal(size=(n, d))
+    rejections, found, picked = 0, 0, 0
+    for k in range(200):
+        draws = {g: block_noise() for g in (0.0,) + grid}
+        null_fn = lambda phi, nu, name, jacobian=False: dg.Evaluation(draws[float(phi[0])], None, None, np.ones(n, bool))
+        sc = dg.grid_test(null_fn, np.zeros(1), None, 0, grid, "val", null_fn(np.zeros(1), None, "val"),
+                          np.ones(n, bool), t, seed=k)
+        rejections += sc.p_value < 0.05
+        a = rng.normal(size=(n, d))
+        effect_fn = lambda phi, nu, name, jacobian=False: dg.Evaluation(draws[0.0] + 3.0 * (phi[0] - 0.1) * a, None,
+                                                                        None, np.ones(n, bool))
+        sc = dg.grid_test(effect_fn, np.zeros(1), None, 0, grid, "val", effect_fn(np.zeros(1), None, "val"),
+                          np.ones(n, bool), t, seed=k)
+        found += sc.p_value < 0.05
+        picked += sc.phi_hat[0] == 0.1
+    assert rejections / 200 <= 0.09
+    assert found / 200 > 0.9 and picked / 200 > 0.9
+
+
 def test_nuisance_absorbs_what_it_explains():
     """An effect whose signature is the nuisance's (here a copy of the log E column) scores
     nothing once the nuisance is projected out."""
