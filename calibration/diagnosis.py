@@ -1015,10 +1015,16 @@ def _base(ctx: Context, fit_split: str, held_out: str, path: str = CHAIN):
 def reduction_with(ctx: Context, names, fit_split: str = "val", held_out: str = "test") -> tuple[float, np.ndarray]:
     """(held-out reduction of the weighted gap [-] on the first effect's path, fitted phi) when
     the effects `names` are fitted together from the base model -- the validation's "what the
-    true effect would give"."""
+    true effect would give" (a grid-screened one from its best grid value, as `diagnose` fits it)."""
     cols, nonneg = _columns(ctx.lay)
-    path = path_of(ctx, next(c for c in ctx.lay.cands if c.name == names[0]))
+    cands = {c.name: c for c in ctx.lay.cands}
+    path = path_of(ctx, cands[names[0]])
     phi, nu, _, ev_of, ev_fit, ev_out = _base(ctx, fit_split, held_out, path)
+    t_fit = np.asarray(ctx.sessions[fit_split].t)[ctx.sessions[fit_split].rows]
+    for n in names:
+        if cands[n].grid:
+            phi[cols[n]] = grid_test(ev_of, phi, nu, int(cols[n][0]), cands[n].grid, fit_split, ev_fit, ev_fit.ok,
+                                     t_fit).phi_hat
     free = np.concatenate([cols[n] for n in names])
     phi, nu, _ = fit(ev_of, phi, nu, free, np.intersect1d(free, nonneg), fit_split, ev_fit.ok, bool(ctx.device.material.identify))
     ev_o = ev_of(phi, nu, held_out, jacobian=False)
