@@ -461,10 +461,16 @@ class Context:
         return self.est.device
 
 
+def _ridge_solve(Ha, Yn, reg):
+    """(Cholesky factor of the normal matrix, ridge solution M (p, m))."""
+    cf = cho_factor(Ha.T @ Ha + jnp.diag(reg))
+    return cf, cho_solve(cf, Ha.T @ Yn)
+
+
 @jax.custom_jvp
 def _ridge(Ha, Yn, reg):
     """argmin_M |Ha M - Yn|^2 + sum_j reg_j |M_j|^2: (p, m) for Ha (n, p), Yn (n, m), reg (p,)."""
-    return cho_solve(cho_factor(Ha.T @ Ha + jnp.diag(reg)), Ha.T @ Yn)
+    return _ridge_solve(Ha, Yn, reg)[1]
 
 
 @_ridge.defjvp
@@ -474,8 +480,7 @@ def _ridge_jvp(primals, tangents):
     # strip's ensemble has p = 2305 features, so forming dA cost ~20 GFLOP per direction)
     Ha, Yn, reg = primals
     dHa, dYn, dreg = tangents
-    cf = cho_factor(Ha.T @ Ha + jnp.diag(reg))
-    M = cho_solve(cf, Ha.T @ Yn)
+    cf, M = _ridge_solve(Ha, Yn, reg)
     R = Yn - Ha @ M
     dM = cho_solve(cf, dHa.T @ R + Ha.T @ (dYn - dHa @ M) - dreg[:, None] * M)
     return M, dM
@@ -881,7 +886,7 @@ def grid_test(evaluate_fn, phi, nuisance, col: int, grid, name: str, ev0: Evalua
         trial[col] = g
         ev = evaluate_fn(trial, nuisance, name, jacobian=False)
         both = mask & ev0.ok & ev.ok
-        d = np.where(both, np.sum(ev0.r ** 2, 1) - np.sum(np.where(both[:, None], ev.r, 0.0) ** 2, 1), 0.0)
+        d = np.where(both, np.sum(ev0.r ** 2, 1) - np.sum(ev.r ** 2, 1), 0.0)   # NaN rows are not both
         D.append([d[b == k].sum() for k in np.unique(b)])
     D = np.array(D).T                                                   # (B, G)
     scale = np.sqrt(np.sum(D ** 2, 0))
