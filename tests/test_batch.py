@@ -84,7 +84,7 @@ def _loss(rm, spec, p, known, w):
 def test_batch_implicit_gradients_match_central_differences(finger_case):
     _, p, spec, rm, lams, targets, _ = finger_case
     # converged far below the step the differences take (the estimator's default stops at 1e-6)
-    tight = dataclasses.replace(spec, gn_rtol=1e-10, newton=spec.newton._replace(rtol=1e-10))
+    tight = dataclasses.replace(spec, gn_rtol=1e-10, max_gn_iters=60, newton=spec.newton._replace(rtol=1e-10))
     T, K = jnp.asarray(targets), jnp.asarray(lams[:, :1])
     w = jnp.asarray(np.random.default_rng(0).normal(size=(5, rm.full.effectors["markers"][0].shape[0], 3)))
     loss = _loss(rm, tight, p, K, w)

@@ -84,7 +84,7 @@ def _thinned(ctx, every=4):
 def _tight(ctx):
     """ctx with its chains' estimates converged far below the differences' steps (the default
     stops the Gauss-Newton at 1e-6: its noise alone is ~1e-3 of these differences)."""
-    tight = lambda sp: dataclasses.replace(sp, gn_rtol=1e-10, newton=sp.newton._replace(rtol=1e-10))
+    tight = lambda sp: dataclasses.replace(sp, gn_rtol=1e-10, max_gn_iters=60, newton=sp.newton._replace(rtol=1e-10))
     retol = lambda red: ch.ReducedChain({x: (rm, tight(sp)) for x, (rm, sp) in red.problems.items()}, red.train_s)
     return dataclasses.replace(ctx, red=retol(ctx.red), alts={k: (e, retol(r)) for k, (e, r) in ctx.alts.items()})
 

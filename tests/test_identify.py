@@ -203,8 +203,11 @@ def test_reduced_chain_loss_gradient_matches_finite_differences_and_the_full_cha
     within the reduced model's error."""
     est, data, reg = finger_setup
     red = ch.reduced_chain(est, ch.model_params(E_TRUE))
-    # converged far below the differences' step (the default stops at a 1e-6 relative step)
-    tight = ch.ReducedChain({x: (rm, dataclasses.replace(spec, gn_rtol=1e-11, newton=spec.newton._replace(rtol=1e-11)))
+    # converged far below the differences' step (the default stops at a 1e-6 relative step); the
+    # Gauss-Newton steps converge linearly on the worst frame (15-17 steps to 1e-11 of the default
+    # 20, a margin rounding across runs has eaten), so the step budget is raised with the tolerance
+    tight = ch.ReducedChain({x: (rm, dataclasses.replace(spec, gn_rtol=1e-11, max_gn_iters=60,
+                                                         newton=spec.newton._replace(rtol=1e-11)))
                              for x, (rm, spec) in red.problems.items()}, red.train_s)
     theta = {"model": ch.model_params(1.4e6, 1.1), "regressor": reg}
     chain = np.arange(len(data.frames["val"].t))
