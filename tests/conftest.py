@@ -5,6 +5,7 @@ jax.config.update("jax_enable_x64", True)
 
 
 import contextlib  # noqa: E402
+import dataclasses  # noqa: E402
 import os  # noqa: E402
 import pathlib  # noqa: E402
 import sys  # noqa: E402
@@ -12,6 +13,7 @@ import tempfile  # noqa: E402
 
 import pytest  # noqa: E402
 
+from calibration import chain as ch  # noqa: E402
 from fem_jax import devices as dv  # noqa: E402
 from fem_jax import parametric as pm  # noqa: E402
 
@@ -38,6 +40,19 @@ def small_finger_dev():
 @pytest.fixture(scope="session")
 def small_finger(small_finger_dev):
     return dv.device_model(small_finger_dev)
+
+
+def tight(spec, rtol: float = 1e-10):
+    """spec converged far below a central difference's step (the estimator's default stops the
+    Gauss-Newton at a 1e-6 relative step: its noise alone is ~1e-3 of such differences). The step
+    budget rises with the tolerance: the small finger's worst frame converges linearly and needs
+    15-17 Gauss-Newton steps to 1e-11 of the default 20, a margin rounding across runs has eaten."""
+    return dataclasses.replace(spec, gn_rtol=rtol, max_gn_iters=60, newton=spec.newton._replace(rtol=rtol))
+
+
+def tight_chain(red, rtol: float = 1e-10):
+    """The reduced chain red (calibration.chain.ReducedChain) with every problem's spec `tight`."""
+    return ch.ReducedChain({x: (rm, tight(spec, rtol)) for x, (rm, spec) in red.problems.items()}, red.train_s)
 
 
 @pytest.fixture(autouse=True, scope="module")

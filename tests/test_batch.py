@@ -15,6 +15,8 @@ from fem_jax import parametric as pm
 from fem_jax import inverse as inv
 from fem_jax import reduced as rd
 
+from conftest import tight
+
 
 @pytest.fixture(scope="module")
 def finger_case(small_finger, small_finger_dev):
@@ -84,10 +86,9 @@ def _loss(rm, spec, p, known, w):
 def test_batch_implicit_gradients_match_central_differences(finger_case):
     _, p, spec, rm, lams, targets, _ = finger_case
     # converged far below the step the differences take (the estimator's default stops at 1e-6)
-    tight = dataclasses.replace(spec, gn_rtol=1e-10, max_gn_iters=60, newton=spec.newton._replace(rtol=1e-10))
     T, K = jnp.asarray(targets), jnp.asarray(lams[:, :1])
     w = jnp.asarray(np.random.default_rng(0).normal(size=(5, rm.full.effectors["markers"][0].shape[0], 3)))
-    loss = _loss(rm, tight, p, K, w)
+    loss = _loss(rm, tight(spec), p, K, w)
     theta = jnp.array([0.1, -0.05])  # away from the training material: exact in E and s
     (_, res), (g_theta, g_t) = jax.jit(jax.value_and_grad(loss, argnums=(0, 1), has_aux=True))(theta, T)
     assert np.all(np.asarray(res.status) == inv.CONVERGED)

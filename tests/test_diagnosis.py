@@ -10,7 +10,7 @@ import pytest
 from calibration import chain as ch
 from calibration import diagnosis as dg
 from calibration import identify as idf
-from conftest import file_access
+from conftest import file_access, tight_chain
 
 DATA = Path(__file__).resolve().parents[1] / "datasets"
 
@@ -84,9 +84,7 @@ def _thinned(ctx, every=4):
 def _tight(ctx):
     """ctx with its chains' estimates converged far below the differences' steps (the default
     stops the Gauss-Newton at 1e-6: its noise alone is ~1e-3 of these differences)."""
-    tight = lambda sp: dataclasses.replace(sp, gn_rtol=1e-10, max_gn_iters=60, newton=sp.newton._replace(rtol=1e-10))
-    retol = lambda red: ch.ReducedChain({x: (rm, tight(sp)) for x, (rm, sp) in red.problems.items()}, red.train_s)
-    return dataclasses.replace(ctx, red=retol(ctx.red), alts={k: (e, retol(r)) for k, (e, r) in ctx.alts.items()})
+    return dataclasses.replace(ctx, red=tight_chain(ctx.red), alts={k: (e, tight_chain(r)) for k, (e, r) in ctx.alts.items()})
 
 
 def _gradient_check(ctx, point, directions, rtol):

@@ -22,6 +22,8 @@ from fem_jax.inverse import readout
 from fem_jax.model import effector_positions, full_displacement, make_params
 from fem_jax.solver import equilibrium
 
+from conftest import tight_chain
+
 E_TRUE = 1.2e6
 
 
@@ -203,12 +205,7 @@ def test_reduced_chain_loss_gradient_matches_finite_differences_and_the_full_cha
     within the reduced model's error."""
     est, data, reg = finger_setup
     red = ch.reduced_chain(est, ch.model_params(E_TRUE))
-    # converged far below the differences' step (the default stops at a 1e-6 relative step); the
-    # Gauss-Newton steps converge linearly on the worst frame (15-17 steps to 1e-11 of the default
-    # 20, a margin rounding across runs has eaten), so the step budget is raised with the tolerance
-    tight = ch.ReducedChain({x: (rm, dataclasses.replace(spec, gn_rtol=1e-11, max_gn_iters=60,
-                                                         newton=spec.newton._replace(rtol=1e-11)))
-                             for x, (rm, spec) in red.problems.items()}, red.train_s)
+    tight = tight_chain(red, 1e-11)   # converged far below the differences' step
     theta = {"model": ch.model_params(1.4e6, 1.1), "regressor": reg}
     chain = np.arange(len(data.frames["val"].t))
     batch = {"regressor": (jnp.asarray(data.X["train"]), jnp.asarray(data.Y["train"])), "sweep": None, "chain": chain}
