@@ -14,9 +14,10 @@ knows of such rigs, not from the synthetic lab. Each has a few parameters whose 
 - readings (before the regressor, on each session's resistance sequence): `time_offset`
   (the sensor stream read at t + delta, from its own samples), `sensor_drift` (a drift of
   log R per minute since the session start, and a relaxation: a high-pass part of log R with
-  time constant RELAX_TAU_S scaled by an amplitude), `sensor_hysteresis` (one play operator per
-  segment on log R whose width is a fraction of that segment's spread: the reading is
-  corrected by its lag), `sensor_coupling` (neighbouring segments' resistances mixed by c: the
+  time constant RELAX_TAU_S scaled by an amplitude), `sensor_hysteresis` (a Prandtl-Ishlinskii
+  operator's inverse on log R: plays at fixed thresholds HYSTERESIS_THRESHOLDS x that segment's
+  spread, each with a weight >= 0 -- linear in the weights, so the score is smooth at the null;
+  the reading is corrected by its plays' lags), `sensor_coupling` (neighbouring segments' resistances mixed by c: the
   correction subtracts c times the segment graph's Laplacian);
 - measurements: `marker_offsets` (a constant in-plane offset per marker, taken off the camera
   markers, in the regressor's training targets too), `ft_bias_drift` (the force sensor's bias
@@ -52,11 +53,9 @@ reduced chain and jacfwd of the readings, the regressor's profile and the measur
 the nuisance columns projected out of J. Frames at 30 Hz are correlated, so u is summed per
 BLOCK_S block, each parameter studentised by its blocks' spread, and the null distribution is
 that of random sign flips of whole blocks (a 20 s session has 10 blocks: too few for a
-chi-square with an estimated variance); a single non-negative parameter is tested one-sided. A candidate passes the screen at p < ALPHA /
-(number tested), Bonferroni. The hysteresis' play has a kink at zero width, where its derivative
-follows each sample's noise rather than the motion: it is screened instead on a fixed grid of
-widths (`grid_test`: the largest studentised loss reduction, its null by the same block flips)
-and fitted from the best of them.
+chi-square with an estimated variance); non-negative parameters are tested one-sided (only a
+score that lowers the loss counts). A candidate passes the screen at p < ALPHA / (number
+tested), Bonferroni.
 
 **Two paths.** Sensor-side effects are tested on the whole chain; a mechanical one (gravity,
 stiffening, viscoelasticity, the force sensor's bias), where a force is recorded, on the
@@ -68,7 +67,8 @@ fit split, with the already named effects and the nuisance) and scored on the he
 `present` needs the screen, a held-out reduction of the mean squared gap of at least
 MIN_REDUCTION, and a fitted value whose 95 % interval (block sandwich) excludes zero in at least
 one parameter (added after the first blind validation run named sensor relaxation on the
-viscoelastic strip with both its intervals across zero: CHANGELOG); the strongest present effect is switched on and the rest re-screened (greedy
+viscoelastic strip with both its intervals across zero: CHANGELOG); of the passing candidates, the present one whose fit lowers the fit split's loss most
+(the screen's p-values saturate with 10 blocks and do not rank) is switched on and the rest re-screened (greedy
 forward selection, held-out stopping). Otherwise an effect whose fitted interval (95 %, block
 sandwich covariance) lies inside its RELEVANCE (a magnitude too small to matter) is `absent`;
 one whose interval reaches past it is `not_detectable` at this noise level. These thresholds are
@@ -90,6 +90,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jax.scipy.linalg import cho_factor, cho_solve
+from scipy.optimize import lsq_linear
 
 from fem_jax import batch as bt
 from fem_jax.estimator import Status
@@ -107,9 +108,12 @@ RELAX_TAU_S = 5.0  # [s] the relaxation's time constant (carbon-ink gauges: seco
 GRAVITY = 9.81  # [m/s^2]
 FIT_ITERS = 5  # Gauss-Newton iterations of a candidate's fit
 N_BOOT = 200  # bootstrap resamples of the shares
-# the hysteresis' screen widths [x the segment's log-R spread]: from below the reading's noise (a
-# count per sample is 0.05-0.2 of the strip's spreads) to well past it, geometric
-HYSTERESIS_GRID = (0.025, 0.05, 0.1, 0.2, 0.4)
+# the hysteresis' play thresholds [x the segment's log-R spread]: geometric, from about the
+# reading's noise (one count per sample is 0.03-0.16 of the strip's spreads) to a loop whose branches
+# join only after most of the range (a segment's excursion is ~+-2 spreads); a play's width itself has a
+# kink at zero, where its derivative follows each sample's noise, so the widths are fixed and only
+# the weights are fitted, as Prandtl-Ishlinskii models are identified
+HYSTERESIS_THRESHOLDS = (0.1, 0.2, 0.4, 0.8, 1.6)
 MAX_EFFECTS = 4  # forward selection stops after this many present effects
 # a present effect may leave at most 5 % of the held-out frames unestimated (compared on the
 # frames both models estimate): frames at the edge of the reduced model's training box move in
@@ -155,7 +159,6 @@ class Candidate(NamedTuple):
     nonnegative: bool = False
     present_at_rest: bool = False
     mechanical: bool = False   # acts on the mechanics: tested on the MECHANICS path where a force is recorded
-    grid: tuple = ()   # a model with a kink at its null: screened on these values (`grid_test`), not by its score
 
 
 def candidates(streams: tuple, n_markers: int, changed_models: tuple = ()) -> tuple[Candidate, ...]:
@@ -163,7 +166,7 @@ def candidates(streams: tuple, n_markers: int, changed_models: tuple = ()) -> tu
     the camera, the reference: "sensor" and, where recorded, "pressure" and "force"; the finger
     adds a time offset for each, the force sensor's bias and drift, and viscoelasticity, which
     only a recorded force shows). Relevance: 10 ms (a third of a camera frame); 1 % of a
-    segment's spread for the hysteresis' width and the coupling; relaxation 2 % and drift
+    segment's spread for each hysteresis play's lag (weight x threshold) and the coupling; relaxation 2 % and drift
     0.5 %/min of log R; 0.1 mm a marker axis; 1 deg of tilt; C20 / C10 = 0.2 (it adds ~0.6 % to
     the energy density at 10 % uniaxial strain); 0.02 N and 0.02 N/min of force bias and drift;
     0.5 mm of contact-point offset; 1 % overstress per Prony term; a clamp compliance of
@@ -172,9 +175,8 @@ def candidates(streams: tuple, n_markers: int, changed_models: tuple = ()) -> tu
     (`discretisation`: blend weight w toward the refined mesh's chain, relevance 0.1)."""
     streams = tuple(s for s in ("sensor", "pressure", "force") if s in streams)
     out = [
-        # the play's derivative at zero width follows each sample's noise, not the motion: its score
-        # pointed the wrong way even on a recording made with this very model (CHANGELOG session 20)
-        Candidate("sensor_hysteresis", ("width",), ("-",), (0.01,), True, grid=HYSTERESIS_GRID),
+        Candidate("sensor_hysteresis", tuple(f"w_{r:g}" for r in HYSTERESIS_THRESHOLDS), ("-",) * len(HYSTERESIS_THRESHOLDS),
+                  tuple(0.01 / r for r in HYSTERESIS_THRESHOLDS), True),
         Candidate("sensor_drift", ("relax_amplitude", "drift_per_min"), ("-", "1/min"), (0.02, 0.005)),
         Candidate("sensor_coupling", ("c",), ("-",), (0.01,), True),
         Candidate("time_offset", tuple(f"{s}_s" for s in streams), ("s",) * len(streams), (0.01,) * len(streams)),
@@ -280,7 +282,7 @@ def _interp(t, ts, values):
 def _play(x, width):
     """A play (backlash) operator along time on each column of x (n, c) with half-widths
     width (c,): y_t = clip(y_{t-1}, x_t - w, x_t + w), y_0 = x_0 -- the output lags the input
-    by w once it moves."""
+    by w once it moves (it starts relaxed: the sensor has rested at its first reading)."""
     def step(y, xt):
         y = jnp.clip(y, xt - width, xt + width)
         return y, y
@@ -301,7 +303,7 @@ def readings(lay: Layout, phi, s: Session, spread) -> jax.Array:
     """The session's resistances (n, n_seg) [ohm] at the camera frames as the extended sensor
     model corrects them (phi = 0: the stream interpolated at the camera times, as
     calibration.frames does). spread (n_seg,): each segment's log-R spread on the training
-    session (the hysteresis width's unit)."""
+    session (the hysteresis thresholds' unit)."""
     delay = lay.get(phi, "time_offset")
     t = s.t + (delay[0] if delay.size else 0.0)
     x = jnp.log(_interp(t, s.sensor_t, s.sensor_R))
@@ -311,8 +313,14 @@ def readings(lay: Layout, phi, s: Session, spread) -> jax.Array:
         x = x - rate * (s.t - s.t[0])[:, None] / 60.0
         x = x - a * (x - _lowpass(x, jnp.diff(s.t), RELAX_TAU_S))
     hyst = lay.get(phi, "sensor_hysteresis")
-    if hyst.size:  # the reading lags by the play's width: lead it by as much
-        x = 2.0 * x - _play(x, hyst[0] * spread)
+    if hyst.size:
+        # a Prandtl-Ishlinskii reading H[u] = u - sum_g w_g (u - P_g[u]) lags the strain u; to
+        # first order in the weights u = x + sum_g w_g (x - P_g[x]): the narrow plays give the
+        # inverse's steep branch just after a reversal, the wide ones its rounding (a low-pass on
+        # the plays' input, against the reading's noise, took that branch away: CHANGELOG)
+        r = jnp.asarray(HYSTERESIS_THRESHOLDS)[:, None] * spread[None, :]        # (G, n_seg)
+        lag = x[:, None, :] - _play(jnp.tile(x, (1, len(r))), r.reshape(-1)).reshape(x.shape[0], len(r), x.shape[1])
+        x = x + jnp.einsum("g,ngc->nc", hyst, lag)
     R = jnp.exp(x)
     coup = lay.get(phi, "sensor_coupling")
     if coup.size:
@@ -823,12 +831,15 @@ MAX_FLIPS = 4096  # sign-flip draws of the score's null distribution (all of the
 
 def _studentised(U, signs, one_sided: bool):
     """The statistic of block contributions U (B, p) under sign flips signs (F, B): per parameter
-    the score over its block standard deviation; summed squares, or (one-sided, p = 1) the signed
-    value towards a positive parameter (u < 0 lowers the loss)."""
+    the score over its block standard deviation; summed squares, or (one-sided: parameters >= 0)
+    the summed squares of the parts towards positive parameters (u < 0 lowers the loss; p = 1:
+    the signed value itself, which orders the flips alike where it is positive)."""
     scale = np.sqrt(np.sum(U ** 2, axis=0))
     scale = np.where(scale > 0, scale, 1.0)
     z = (signs @ U) / scale
-    return -z[:, 0] if one_sided else np.sum(z ** 2, axis=1)
+    if not one_sided:
+        return np.sum(z ** 2, axis=1)
+    return -z[:, 0] if z.shape[1] == 1 else np.sum(np.maximum(-z, 0.0) ** 2, axis=1)
 
 
 def score_test(ev: Evaluation, cols, t, nonnegative: bool, mask, seed: int = 0, extra_nuisance=None) -> Score:
@@ -837,7 +848,7 @@ def score_test(ev: Evaluation, cols, t, nonnegative: bool, mask, seed: int = 0, 
     distribution comes from the BLOCK_S blocks of the frame times t (n_v,): under the null each
     block's contribution to the score is symmetric about zero, and flipping the signs of whole
     blocks gives the statistic's null distribution (exact for symmetric blocks, any p, any
-    number of blocks; all 2^B flips up to 12 blocks). p = 1 and nonnegative: one-sided.
+    number of blocks; all 2^B flips up to 12 blocks). nonnegative: one-sided.
     extra_nuisance (n_v, d, q): further nuisance columns for this test."""
     N = ev.N if extra_nuisance is None else np.concatenate([ev.N, extra_nuisance], -1)
     J = _project_nuisance(ev.J[..., cols], N, mask)
@@ -850,9 +861,8 @@ def score_test(ev: Evaluation, cols, t, nonnegative: bool, mask, seed: int = 0, 
     V = U.T @ U
     B = len(U)
     signs = _flips(B, seed)
-    one_sided = nonnegative and len(cols) == 1
-    null = _studentised(U, signs, one_sided)
-    stat = float(_studentised(U, np.ones((1, B)), one_sided)[0])
+    null = _studentised(U, signs, nonnegative)
+    stat = float(_studentised(U, np.ones((1, B)), nonnegative)[0])
     pv = float(np.mean(null >= stat - 1e-12))
     H = np.einsum("ndp,ndq->pq", J, J)
     Hinv = np.linalg.pinv(H, rcond=1e-12)
@@ -867,38 +877,6 @@ def _flips(B: int, seed: int = 0) -> np.ndarray:
     signs = np.random.default_rng(seed).choice([-1.0, 1.0], size=(MAX_FLIPS, B))
     signs[0] = 1.0
     return signs
-
-
-def grid_test(evaluate_fn, phi, nuisance, col: int, grid, name: str, ev0: Evaluation, mask, t, seed: int = 0) -> Score:
-    """The screen of a one-parameter candidate whose model has a kink at its null (column col of
-    phi): the fit split's loss lowered by each value of grid, from the evaluation ev0 at phi.
-    Per BLOCK_S block b and grid value g, D_bg = sum over the block's frames (masked, estimated at
-    both) of |r_0|^2 - |r_g|^2; the statistic is the largest over g of sum_b D_bg studentised by
-    its blocks, and its null distribution the same maximum under sign flips of whole blocks (the
-    same flips for every g: the choice of g is paid for). At the null a value away from it can only
-    raise the loss on average, so the test is conservative there. phi_hat: the grid value that
-    lowers the loss most; its interval: the grid values on either side (the screen's resolution),
-    as a covariance. The nuisance and named effects stay where they are."""
-    b = blocks(t)
-    D = []
-    for g in grid:
-        trial = np.array(phi, float)
-        trial[col] = g
-        ev = evaluate_fn(trial, nuisance, name, jacobian=False)
-        both = mask & ev0.ok & ev.ok
-        d = np.where(both, np.sum(ev0.r ** 2, 1) - np.sum(ev.r ** 2, 1), 0.0)   # NaN rows are not both
-        D.append([d[b == k].sum() for k in np.unique(b)])
-    D = np.array(D).T                                                   # (B, G)
-    scale = np.sqrt(np.sum(D ** 2, 0))
-    scale = np.where(scale > 0, scale, 1.0)
-    signs = _flips(len(D), seed)
-    null = np.max(signs @ D / scale, 1)
-    stat = float(np.max(D.sum(0) / scale))
-    best = int(np.argmax(D.sum(0)))
-    edges = (0.0,) + tuple(grid) + (2 * grid[-1],)
-    lo, hi = edges[best], edges[best + 2]
-    return Score(D.sum(0), D.T @ D, stat, float(np.mean(null >= stat - 1e-12)), np.array([grid[best]]),
-                 np.array([[((hi - lo) / (2 * 1.96)) ** 2]]))
 
 
 def weighted(ev: Evaluation, sw) -> Evaluation:
@@ -937,13 +915,18 @@ def fit(evaluate_fn, phi0, nuisance0, free_cols, nonneg_cols, name: str, mask, f
         if fit_nuisance:
             A = np.concatenate([A, ev.N[m]], -1)
         A = A.reshape(-1, A.shape[-1])
-        g = A.T @ ev.r[m].reshape(-1)
-        H = A.T @ A
+        b = -ev.r[m].reshape(-1)
+        D = np.sum(A ** 2, 0) + 1e-30
+        # the step's bounds keep the non-negative parameters >= 0: a bounded least squares, not a
+        # clipped free step (clipping one of several correlated weights stalled the hysteresis'
+        # fit at its widest play: 13 % held-out reduction alone, 43 % with the time offset)
+        low = np.full(A.shape[1], -np.inf)
+        low[:len(free_cols)] = np.where(np.isin(free_cols, nonneg_cols), -phi[free_cols], -np.inf)
         while True:  # trial points without their Jacobian: only an accepted one needs it
-            step = -np.linalg.solve(H + damp * np.diag(np.diag(H) + 1e-30), g)
+            step = _damped_bounded_step(A, b, damp * D, low)
             trial, trial_nu = phi.copy(), nu.copy()
             trial[free_cols] += step[:len(free_cols)]
-            trial[nonneg_cols] = np.maximum(trial[nonneg_cols], 0.0)
+            trial[nonneg_cols] = np.maximum(trial[nonneg_cols], 0.0)   # rounding at the bound
             if fit_nuisance:
                 trial_nu += step[len(free_cols):]
             ev_t = evaluate_fn(trial, trial_nu, name, jacobian=False)
@@ -962,6 +945,15 @@ def fit(evaluate_fn, phi0, nuisance0, free_cols, nonneg_cols, name: str, mask, f
         if converged:
             break
     return phi, nu, ev
+
+
+def _damped_bounded_step(A, b, damping, low):
+    """argmin_s |A s - b|^2 + sum_i damping_i s_i^2 subject to s >= low (A (m, p), b (m,),
+    damping (p,), low (p,) with -inf where unbounded): the Levenberg step within the bounds."""
+    if np.all(np.isneginf(low)):
+        return np.linalg.solve(A.T @ A + np.diag(damping), A.T @ b)
+    aug = np.concatenate([A, np.diag(np.sqrt(damping))])
+    return lsq_linear(aug, np.concatenate([b, np.zeros(len(damping))]), bounds=(low, np.inf), method="bvls").x
 
 
 CHAIN, MECHANICS = "chain", "mechanics"   # the paths: the whole chain, or the camera's shape as the target
@@ -1020,16 +1012,11 @@ def _base(ctx: Context, fit_split: str, held_out: str, path: str = CHAIN):
 def reduction_with(ctx: Context, names, fit_split: str = "val", held_out: str = "test") -> tuple[float, np.ndarray]:
     """(held-out reduction of the weighted gap [-] on the first effect's path, fitted phi) when
     the effects `names` are fitted together from the base model -- the validation's "what the
-    true effect would give" (a grid-screened one from its best grid value, as `diagnose` fits it)."""
+    true effect would give"."""
     cols, nonneg = _columns(ctx.lay)
     cands = {c.name: c for c in ctx.lay.cands}
     path = path_of(ctx, cands[names[0]])
     phi, nu, _, ev_of, ev_fit, ev_out = _base(ctx, fit_split, held_out, path)
-    t_fit = np.asarray(ctx.sessions[fit_split].t)[ctx.sessions[fit_split].rows]
-    for n in names:
-        if cands[n].grid:
-            phi[cols[n]] = grid_test(ev_of, phi, nu, int(cols[n][0]), cands[n].grid, fit_split, ev_fit, ev_fit.ok,
-                                     t_fit).phi_hat
     free = np.concatenate([cols[n] for n in names])
     phi, nu, _ = fit(ev_of, phi, nu, free, np.intersect1d(free, nonneg), fit_split, ev_fit.ok, bool(ctx.device.material.identify))
     ev_o = ev_of(phi, nu, held_out, jacobian=False)
@@ -1071,29 +1058,30 @@ def diagnose(ctx: Context, fit_split: str = "val", held_out: str = "test", progr
             # screens (a fit stopped short of its optimum, at the frames it may lose, would
             # otherwise pass every candidate that correlates with what it left)
             extra = ([P["shape_error"]] if c.present_at_rest else []) + [P["ev_fit"].J[..., cols[n]] for n in selected]
-            if c.grid:
-                sc = grid_test(P["ev_of"], phi, nu, int(cols[c.name][0]), c.grid, fit_split, P["ev_fit"],
-                               P["mask_fit"], t_fit)
-            else:
-                sc = score_test(P["ev_fit"], cols[c.name], t_fit, c.nonnegative, P["mask_fit"],
-                                extra_nuisance=np.concatenate(extra, -1) if extra else None)
+            sc = score_test(P["ev_fit"], cols[c.name], t_fit, c.nonnegative, P["mask_fit"],
+                            extra_nuisance=np.concatenate(extra, -1) if extra else None)
             screens[c.name] = sc
             verdict = "absent" if _inside_relevance(c, sc.phi_hat, sc.cov) else "not_detectable"
             findings[c.name] = Finding(c.name, verdict, sc.p_value, sc.statistic, None,
                                        _param_report(c, sc.phi_hat, sc.cov), "screened, not fitted", on[c.name])
         passing = sorted((screens[c.name].p_value, c.name) for c in remaining if screens[c.name].p_value < level)
         say(f"screen: {len(passing)} of {len(remaining)} candidates pass at p < {level:.3g}")
-        added = False
+        fits = []
         for pv, name in passing:
-            c = next(c for c in lay.cands if c.name == name)
             P = st[on[name]]
             free = np.concatenate([cols[n] for n in selected + [name]])
             say(f"fitting {name} (with {selected or 'nothing else'}) on the {on[name]} path")
-            start = phi.copy()
-            if c.grid:  # from the screen's best grid value: at the kink the Gauss-Newton step points anywhere
-                start[cols[name]] = screens[name].phi_hat
-            phi_c, nu_c, ev_c = fit(P["ev_of"], start, nu, free, np.intersect1d(free, nonneg), fit_split,
+            phi_c, nu_c, ev_c = fit(P["ev_of"], phi, nu, free, np.intersect1d(free, nonneg), fit_split,
                                     P["mask_fit"], fit_nuisance)
+            m = P["mask_fit"] & ev_c.ok
+            gain = 1.0 - np.mean(ev_c.r[m] ** 2) / np.mean(P["ev_fit"].r[m] ** 2)
+            fits.append((gain, pv, name, phi_c, nu_c, ev_c))
+        # strongest first by the fit split's loss reduction: with 10 blocks the screen's p-values
+        # saturate (1/1024-2/1024) and do not rank; the held-out split still decides each verdict
+        added = False
+        for _, pv, name, phi_c, nu_c, ev_c in sorted(fits, key=lambda f: -f[0]):
+            c = next(c for c in lay.cands if c.name == name)
+            P = st[on[name]]
             ev_o = P["ev_of"](phi_c, nu_c, held_out, jacobian=False)
             m = P["mask_out"] & ev_o.ok
             g_new, g_cur = float(np.mean(ev_o.r[m] ** 2)), float(np.mean(P["ev_out"].r[m] ** 2))

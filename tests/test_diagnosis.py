@@ -3,6 +3,7 @@ gradient is the loss' gradient (central differences, float64), a blind strip cas
 import dataclasses
 from pathlib import Path
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -100,13 +101,19 @@ def _gradient_check(ctx, point, directions, rtol):
         assert abs(float(u @ e) - fd) <= rtol * abs(fd), (u @ e, fd, np.flatnonzero(e))
 
 
-# The steps, from a sweep of each parameter's step (CHANGELOG). With a hysteresis width on, every
-# parameter that reaches the readings goes through the play operator, whose output is piecewise
-# linear in its switching steps: the loss has kinks ~1e-7 apart (relative), so a difference over
-# 1e-4 of a parameter crosses some and is off by ~2e-3 (1e-3: ~2e-2; 1e-2: ~1e-1) while one over
-# 1e-5 crosses none and agrees to <= 8e-7. The tilt is smooth but moves the loss ~1e6 times less
-# than they do: below 1e-3 of it the estimates' convergence noise dominates (1e-2: 3e-6).
-READING_STEP, TILT_STEP = 1e-5, 1e-2
+# The steps, from sweeps of each parameter's step (CHANGELOG). Every parameter that reaches the
+# readings goes through the plays and the strip CNN's ReLUs (2,304 per frame, ~4e6 over the
+# training session the output layer's profile is refitted on): the loss is piecewise smooth, kinks
+# ~1e-7 apart (relative), so a difference over 1e-4 of a parameter crosses some and is off by ~2e-3
+# while one over 1e-5 crosses none and agrees to <= 6e-6. The time offset is worse: its loss slope
+# is a small sum of large per-frame terms of both signs, and at 4 ms its kinks lie ~1e-8 s apart. Its
+# difference is off by 9e-5 at 1e-8 s (the estimates' convergence noise), 4.5e-4 at 4e-8 s, 6e-3 at
+# 1e-6 s and 0.2 at 1.6e-5 s; so it is checked where it enters, on the readings, to 2e-6 (3.5e-7
+# measured), and through the whole chain to TIME_OFFSET_RTOL. The tilt is smooth, but the loss
+# moves little with it: below 3e-2 of it the convergence noise dominates (1e-2: 4e-5 off, 3e-2:
+# 6e-6, 1e-1: 3e-7).
+READING_STEP, TILT_STEP = 1e-5, 1e-1
+TIME_OFFSET_RTOL = 2e-3
 GRADIENT_RTOL = 1e-5
 
 
@@ -117,13 +124,13 @@ def test_score_gradient_matches_central_differences(strip_ctx):
     *_, ctx = strip_ctx
     sl = ctx.lay.slices
     phi = np.zeros(ctx.lay.size)
-    point = {"sensor_hysteresis": [0.02], "sensor_drift": [0.01, 0.002], "sensor_coupling": [0.01],
+    point = {"sensor_hysteresis": [0.0, 0.02, 0.0, 0.0, 0.0], "sensor_drift": [0.01, 0.002], "sensor_coupling": [0.01],
              "time_offset": [0.004], "gravity": [2.0]}   # stiffening: tests/test_diagnosis_finger.py
     for name, v in point.items():
         phi[sl[name]] = v
     phi[sl["marker_offsets"]] = 2e-5 * np.cos(np.arange(sl["marker_offsets"].stop - sl["marker_offsets"].start))
-    cols = [sl["sensor_hysteresis"].start, sl["sensor_drift"].start, sl["sensor_drift"].start + 1,
-            sl["sensor_coupling"].start, sl["time_offset"].start, sl["marker_offsets"].start + 3]
+    cols = [sl["sensor_drift"].start, sl["sensor_drift"].start + 1,
+            sl["sensor_coupling"].start, sl["marker_offsets"].start + 3]
     # central differences along each column at its own step (moved together, the sensor's steps
     # add up in the readings and cross a kink of the play: 1.1e-5 measured along a random mix)
     ctx = _tight(_thinned(ctx))
@@ -132,9 +139,21 @@ def test_score_gradient_matches_central_differences(strip_ctx):
         e = np.zeros_like(phi)
         e[c] = READING_STEP * max(abs(phi[c]), 1e-3)
         directions.append(e)
+    plays = np.zeros_like(phi)   # the hysteresis' weights together
+    plays[sl["sensor_hysteresis"]] = READING_STEP * 0.02 * np.arange(1, 6)
     tilt = np.zeros_like(phi)
     tilt[sl["gravity"].start] = TILT_STEP * phi[sl["gravity"].start]
-    _gradient_check(ctx, phi, directions + [tilt], GRADIENT_RTOL)
+    delay = np.zeros_like(phi)
+    delay[sl["time_offset"]] = READING_STEP * phi[sl["time_offset"]]
+    # the time offset where it enters: both sessions' readings (the regressor's targets, and the
+    # training session's features its output layer is refitted on), every frame
+    for name in ("train", "val"):
+        log_r = lambda p: jnp.log(dg.readings(ctx.lay, p, ctx.sessions[name], ctx.spread))
+        jv = np.asarray(jax.jvp(log_r, (jnp.asarray(phi),), (jnp.asarray(delay),))[1])
+        fd = 0.5 * np.asarray(log_r(jnp.asarray(phi + delay)) - log_r(jnp.asarray(phi - delay)))
+        assert np.abs(jv - fd).max() <= 2e-6 * np.abs(fd).max(), (name, np.abs(jv - fd).max(), np.abs(fd).max())
+    _gradient_check(ctx, phi, directions + [plays, tilt], GRADIENT_RTOL)
+    _gradient_check(ctx, phi, [delay], TIME_OFFSET_RTOL)
 
 
 def test_where_slices_partition_the_frames_and_coverage_marks_extrapolation(strip_ctx):
@@ -233,31 +252,55 @@ def test_score_test_sign_flip_null_is_calibrated():
     assert found / 200 > 0.95
 
 
-def test_grid_screen_pays_for_its_choice_and_finds_a_kinked_effect():
-    """The grid screen of a parameter with a kink at its null. Null: every grid value's residual
-    is block noise of its own, as likely to lower the loss as to raise it -- the screen, its
-    maximum over the five values included, rejects at its level (a test of the chosen value
-    alone would reject ~5 times as often). Effect at a grid value: found, that value picked."""
+def test_one_sided_screen_of_several_weights_is_calibrated_and_finds_one():
+    """The screen of several non-negative parameters (the hysteresis' play weights) counts only
+    scores that lower the loss. Null: residuals that are block noise, columns correlated with
+    each other as neighbouring plays' are -- it rejects at about its level. An effect in one
+    weight: found."""
     rng = np.random.default_rng(2)
-    n, d, grid = 600, 3, (0.025, 0.05, 0.1, 0.2, 0.4)
+    n, d, p = 600, 3, 4
     t = np.arange(n) / 30.0
-    block_noise = lambda: np.repeat(rng.normal(size=(n // 60 + 1, d)), 60, axis=0)[:n] + 0.3 * rng.normal(size=(n, d))
-    rejections, found, picked = 0, 0, 0
+    rejections, found = 0, 0
     for k in range(200):
-        draws = {g: block_noise() for g in (0.0,) + grid}
-        null_fn = lambda phi, nu, name, jacobian=False: dg.Evaluation(draws[float(phi[0])], None, None, np.ones(n, bool))
-        sc = dg.grid_test(null_fn, np.zeros(1), None, 0, grid, "val", null_fn(np.zeros(1), None, "val"),
-                          np.ones(n, bool), t, seed=k)
-        rejections += sc.p_value < 0.05
-        a = rng.normal(size=(n, d))
-        effect_fn = lambda phi, nu, name, jacobian=False: dg.Evaluation(draws[0.0] + 3.0 * (phi[0] - 0.1) * a, None,
-                                                                        None, np.ones(n, bool))
-        sc = dg.grid_test(effect_fn, np.zeros(1), None, 0, grid, "val", effect_fn(np.zeros(1), None, "val"),
-                          np.ones(n, bool), t, seed=k)
-        found += sc.p_value < 0.05
-        picked += sc.phi_hat[0] == 0.1
-    assert rejections / 200 <= 0.09
-    assert found / 200 > 0.9 and picked / 200 > 0.9
+        base = rng.normal(size=(n, d, 1))
+        J = base + 0.5 * rng.normal(size=(n, d, p))        # correlated columns
+        r = np.repeat(rng.normal(size=(n // 60 + 1, d)), 60, axis=0)[:n] * base[..., 0] + 0.1 * rng.normal(size=(n, d))
+        ev = dg.Evaluation(r, J, np.zeros((n, d, 0)), np.ones(n, bool))
+        rejections += dg.score_test(ev, list(range(p)), t, True, np.ones(n, bool), seed=k).p_value < 0.05
+        ev_sig = dg.Evaluation(r - 1.0 * J[..., 2], J, np.zeros((n, d, 0)), np.ones(n, bool))
+        found += dg.score_test(ev_sig, list(range(p)), t, True, np.ones(n, bool), seed=k).p_value < 0.05
+    assert 0.01 <= rejections / 200 <= 0.09
+    assert found / 200 > 0.9
+
+
+def test_hysteresis_correction_undoes_a_prandtl_ishlinskii_reading():
+    """A reading made by a Prandtl-Ishlinskii operator on the strain (plays at the candidate's
+    thresholds, weights summing to 0.3) along loops of several amplitudes and periods of 4-6 s:
+    the correction is linear in its weights, and at the least-squares weights it takes the
+    reading to within a part of its lag of the strain (the operator's inverse is in the family,
+    near enough); with the weights at zero it is the reading."""
+    n, n_seg = 900, 2
+    t = np.arange(n) / 30.0
+    u = np.stack([0.05 * np.sin(2 * np.pi * t / 6.0) * (1 + 0.5 * np.sin(2 * np.pi * t / 17.0)),
+                  0.03 * np.sin(2 * np.pi * t / 4.0 + 1.0)], 1)
+    spread = u.std(0)
+    w = np.array([0.05, 0.1, 0.1, 0.05, 0.0])
+    thr = np.asarray(dg.HYSTERESIS_THRESHOLDS)[:, None] * spread
+    plays = np.stack([np.asarray(dg._play(jnp.asarray(u), jnp.asarray(r))) for r in thr], 1)   # (n, G, n_seg)
+    x = u - np.einsum("g,ngc->nc", w, u[:, None, :] - plays)
+    lay = dg.layout([c for c in dg.candidates(("sensor",), 3) if c.name == "sensor_hysteresis"])
+    empty = jnp.zeros(0)
+    s = dg.Session(jnp.asarray(t), np.arange(n), jnp.asarray(t), jnp.asarray(np.exp(x)), jnp.zeros((n, 3, 2)),
+                   empty, empty, empty, empty, np.zeros(n))
+    correct = lambda a: np.log(np.asarray(dg.readings(lay, jnp.asarray(a, float), s, jnp.asarray(spread))))
+    np.testing.assert_array_equal(np.asarray(dg.readings(lay, jnp.zeros(5), s, jnp.asarray(spread))), np.exp(x))
+    x = correct(np.zeros(5))
+    cols = np.stack([correct(e) - x for e in np.eye(5)], -1).reshape(-1, 5)
+    np.testing.assert_allclose(correct(w) - x, (cols @ w).reshape(x.shape), atol=1e-15)   # linear
+    a = np.linalg.lstsq(cols, (u - x).reshape(-1), rcond=None)[0]
+    lag, left = np.abs(x - u).max(0), np.abs(correct(a) - u).max(0)
+    assert np.all(lag > 0.05 * spread)       # the loops are wide enough to matter
+    assert np.all(left < 0.15 * lag), (left, lag, a)   # 0.11 and 0.06 of it
 
 
 def test_nuisance_absorbs_what_it_explains():
