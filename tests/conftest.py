@@ -1,13 +1,26 @@
-"""float64 for the solver and the gradient checks (DESIGN.md: at the entry points, not on import)."""
+"""float64 for the solver and the gradient checks (DESIGN.md: at the entry points, not on import),
+and one on-disk cache of compiled programs for the whole run."""
+import os
+import pathlib
+
 import jax
 
 jax.config.update("jax_enable_x64", True)
+# Each module starts without the compiled programs of the ones before (`_fresh_jax_caches`), the
+# test workers and the tests' own processes are separate, yet most compile the same strip and
+# finger programs: they share them through JAX's persistent cache (keyed by the program, the
+# versions and the flags, so a stale entry is never used). Set in the environment too, for the
+# processes the tests start.
+_COMPILED = pathlib.Path(__file__).resolve().parents[1] / ".pytest_cache" / "jax_compiled"
+os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(_COMPILED))
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.2")
+jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
+jax.config.update("jax_persistent_cache_min_compile_time_secs",
+                  float(os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"]))
 
 
 import contextlib  # noqa: E402
 import dataclasses  # noqa: E402
-import os  # noqa: E402
-import pathlib  # noqa: E402
 import sys  # noqa: E402
 import tempfile  # noqa: E402
 
