@@ -30,6 +30,7 @@ outline's area centroid against the projected centre), it is at most 0.004 px (s
 from __future__ import annotations
 
 import math
+import multiprocessing
 import time
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -330,15 +331,29 @@ def track_frame(image: np.ndarray, calib: CameraCalibration, n_markers: int):
     return px[1:], px[0], xz[1:]
 
 
+class _StopOrOrphaned:
+    """Set when `stop` (an Event, or None) is, or when this process' parent (multiprocessing's;
+    none: the main process) is no longer alive."""
+
+    def __init__(self, stop):
+        self.stop, self.parent = stop, multiprocessing.parent_process()
+
+    def is_set(self) -> bool:
+        return (self.stop is not None and self.stop.is_set()) or (self.parent is not None and not self.parent.is_alive())
+
+
 def track_stream(source, calib: CameraCalibration, n_markers: int, rate_hz: float | None, out, stop,
                  loop: bool = True) -> None:
     """Track every frame of `source` (see `camera_frames`) and put on the queue `out`, per frame,
     ("frame", t_host_s, markers_px, base_px) or ("failed", t_host_s, message); ("error", message)
     if the source cannot be opened; ("end",) when it ends or `stop` (an Event) is set. Meant to run
     in a process of its own (`multiprocessing`, spawned): tracking holds the interpreter lock for
-    milliseconds a frame, which an estimator in the same process would wait for."""
+    milliseconds a frame, which an estimator in the same process would wait for. It also ends
+    when the process that started it is gone: a looping source would otherwise track on for
+    ever, an orphan, once its parent exits without setting `stop` (one did, for 50 min after a
+    test run)."""
     try:
-        for f in camera_frames(source, rate_hz, loop=loop, stop=stop):
+        for f in camera_frames(source, rate_hz, loop=loop, stop=_StopOrOrphaned(stop)):
             try:
                 px, base, _ = track_frame(f.image, calib, n_markers)
             except ValueError as e:

@@ -144,9 +144,28 @@ def _record_cmd(link, out, duration=None):
     return cmd + (["--duration", str(duration)] if duration else [])
 
 
+def _children(pid: int) -> list[int]:
+    """The child processes of pid (Linux /proc)."""
+    out = []
+    for task in os.listdir(f"/proc/{pid}/task"):
+        with open(f"/proc/{pid}/task/{task}/children") as fh:
+            out += [int(c) for c in fh.read().split()]
+    return out
+
+
+def _running(pid: int) -> bool:
+    """pid exists and is not a zombie (an orphan's zombie may wait for a reaper that never comes)."""
+    try:
+        with open(f"/proc/{pid}/stat") as fh:
+            return fh.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except FileNotFoundError:
+        return False
+
+
 def test_a_recording_killed_mid_session_leaves_a_loadable_dataset(tmp_path):
     """record, killed with SIGKILL after ~4 s of a real-time stream: its journal recovers into a
-    dataset holding all but (at most) the last second before the kill."""
+    dataset holding all but (at most) the last second before the kill, and its camera process
+    ends with it."""
     rec = ds.load_recording(f"{STRIP}/test")
     link, out = tmp_path / "board", tmp_path / "session"
     with BoardEmulator(rec, link, speed=1.0):
@@ -157,10 +176,16 @@ def test_a_recording_killed_mid_session_leaves_a_loadable_dataset(tmp_path):
         while not list(journal.glob("chunk_*.npz")) and time.monotonic() - t0 < 60:
             time.sleep(0.05)
         time.sleep(4.0)
+        children = _children(proc.pid)   # the camera's tracking process (spawned) and its helpers
         proc.send_signal(signal.SIGKILL)
         t_kill = time.monotonic()
         proc.wait()
     assert proc.returncode == -signal.SIGKILL and not out.exists()
+    # the camera process does not track on, an orphan, once its recorder is gone
+    assert children
+    while [c for c in children if _running(c)] and time.monotonic() - t_kill < 30:
+        time.sleep(0.1)
+    assert not [c for c in children if _running(c)], "the recorder's camera process outlived it"
     paths, report = jn.recover(journal, out)
     d = ds.load_dataset(out)
     r = d["train"]
