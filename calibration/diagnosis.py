@@ -67,7 +67,12 @@ fit split, with the already named effects and the nuisance) and scored on the he
 `present` needs the screen, a held-out reduction of the mean squared gap of at least
 MIN_REDUCTION, and a fitted value whose 95 % interval (block sandwich) excludes zero in at least
 one parameter (added after the first blind validation run named sensor relaxation on the
-viscoelastic strip with both its intervals across zero: CHANGELOG); of the passing candidates, the present one whose fit lowers the fit split's loss most
+viscoelastic strip with both its intervals across zero: CHANGELOG), and isolation from every
+rival on its path: its one-step gain on the fit split, block by block, must beat each other
+candidate's by a block sign-flip test at ALPHA (`isolation_p`; a candidate that passes all but
+this is `not_detectable`: the data hold the effect but not which one it is -- fault isolation
+names an effect it cannot tell from another as such, not by a guess); of the passing candidates,
+the present one whose fit lowers the fit split's loss most
 (the screen's p-values saturate with 10 blocks and do not rank) is switched on and the rest re-screened (greedy
 forward selection, held-out stopping). Otherwise an effect whose fitted interval (95 %, block
 sandwich covariance) lies inside its RELEVANCE (a magnitude too small to matter) is `absent`;
@@ -850,13 +855,8 @@ def score_test(ev: Evaluation, cols, t, nonnegative: bool, mask, seed: int = 0, 
     blocks gives the statistic's null distribution (exact for symmetric blocks, any p, any
     number of blocks; all 2^B flips up to 12 blocks). nonnegative: one-sided.
     extra_nuisance (n_v, d, q): further nuisance columns for this test."""
-    N = ev.N if extra_nuisance is None else np.concatenate([ev.N, extra_nuisance], -1)
-    J = _project_nuisance(ev.J[..., cols], N, mask)
-    r = np.where(mask[:, None], ev.r, 0.0)
-    J = np.where(mask[:, None, None], J, 0.0)
-    contrib = np.einsum("ndp,nd->np", J, r)             # per frame
-    b = blocks(t)
-    U = np.stack([contrib[b == k].sum(0) for k in np.unique(b)])   # (B, p)
+    J, r = _screen_design(ev, cols, mask, extra_nuisance)
+    U = _per_block(np.einsum("ndp,nd->np", J, r), t)   # (B, p)
     u = U.sum(0)
     V = U.T @ U
     B = len(U)
@@ -867,6 +867,44 @@ def score_test(ev: Evaluation, cols, t, nonnegative: bool, mask, seed: int = 0, 
     H = np.einsum("ndp,ndq->pq", J, J)
     Hinv = np.linalg.pinv(H, rcond=1e-12)
     return Score(u, V, stat, pv, -Hinv @ u, Hinv @ V @ Hinv)
+
+
+def _screen_design(ev: Evaluation, cols, mask, extra_nuisance=None):
+    """(J (n_v, d, p), r (n_v, d)) of a candidate's test: its sensitivities with the nuisance
+    (and extra_nuisance) projected out, both zero outside the masked frames."""
+    N = ev.N if extra_nuisance is None else np.concatenate([ev.N, extra_nuisance], -1)
+    J = _project_nuisance(ev.J[..., cols], N, mask)
+    return np.where(mask[:, None, None], J, 0.0), np.where(mask[:, None], ev.r, 0.0)
+
+
+def _per_block(x, t) -> np.ndarray:
+    """Per-frame values x (n_v, ...) summed per BLOCK_S block of the frame times t (B, ...)."""
+    b = blocks(t)
+    return np.stack([x[b == k].sum(0) for k in np.unique(b)])
+
+
+def block_gains(ev: Evaluation, cols, t, nonnegative: bool, mask, extra_nuisance=None) -> np.ndarray:
+    """(B,) per BLOCK_S block of the frame times t, the decrease of sum |r|^2 that one
+    Gauss-Newton step in the parameters `cols` gives at the current model, with the nuisance
+    projected out as in the candidate's screen (the step >= 0 where the parameters cannot go
+    negative: they are at their null here): what the candidate explains, block by block."""
+    J, r = _screen_design(ev, cols, mask, extra_nuisance)
+    A, b = J.reshape(-1, J.shape[-1]), -r.reshape(-1)
+    if nonnegative:
+        step = lsq_linear(A, b, bounds=(0.0, np.inf), method="bvls").x
+    else:
+        step = np.linalg.lstsq(A, b, rcond=None)[0]
+    after = r + np.einsum("ndp,p->nd", J, step)
+    return _per_block(np.sum(r ** 2 - after ** 2, axis=1), t)
+
+
+def isolation_p(gains, rival_gains, seed: int = 0) -> float:
+    """p-value of "the candidate explains no more of the fit split than the rival": the summed
+    block differences of their `block_gains` (B,) against random sign flips of whole blocks. Two
+    effects whose signatures overlap (a sensor lag and a rate-independent hysteresis on a
+    sinusoidal load) explain the same residual; naming either would be a guess."""
+    D = np.asarray(gains, float) - np.asarray(rival_gains, float)
+    return float(np.mean(_flips(len(D), seed) @ D >= D.sum() - 1e-12 * np.abs(D).sum()))
 
 
 def _flips(B: int, seed: int = 0) -> np.ndarray:
@@ -1051,15 +1089,18 @@ def diagnose(ctx: Context, fit_split: str = "val", held_out: str = "test", progr
     tried: set[str] = set()  # passed a screen, then failed the held-out check: not fitted again
     while len(selected) < MAX_EFFECTS:
         remaining = [c for c in lay.cands if c.name not in selected and c.name not in tried]
-        screens = {}
-        for c in remaining:
+        screens, gains = {}, {}
+        for c in [c for c in lay.cands if c.name not in selected]:   # the tried ones are still rivals
             P = st[on[c.name]]
             # the effects already named are fitted: their parameters are nuisance of the next
             # screens (a fit stopped short of its optimum, at the frames it may lose, would
             # otherwise pass every candidate that correlates with what it left)
             extra = ([P["shape_error"]] if c.present_at_rest else []) + [P["ev_fit"].J[..., cols[n]] for n in selected]
-            sc = score_test(P["ev_fit"], cols[c.name], t_fit, c.nonnegative, P["mask_fit"],
-                            extra_nuisance=np.concatenate(extra, -1) if extra else None)
+            extra = np.concatenate(extra, -1) if extra else None
+            gains[c.name] = block_gains(P["ev_fit"], cols[c.name], t_fit, c.nonnegative, P["mask_fit"], extra)
+            if c.name in tried:
+                continue
+            sc = score_test(P["ev_fit"], cols[c.name], t_fit, c.nonnegative, P["mask_fit"], extra_nuisance=extra)
             screens[c.name] = sc
             verdict = "absent" if _inside_relevance(c, sc.phi_hat, sc.cov) else "not_detectable"
             findings[c.name] = Finding(c.name, verdict, sc.p_value, sc.statistic, None,
@@ -1092,7 +1133,11 @@ def diagnose(ctx: Context, fit_split: str = "val", held_out: str = "test", progr
             lost = int((~ev_o.ok & P["mask_out"]).sum())  # frames the extended model no longer estimates
             se = np.sqrt(np.maximum(np.diag(sc_c.cov), 0.0))
             excludes_null = bool(np.any(np.abs(phi_c[cols[name]]) > 1.96 * se))
-            if reduction >= MIN_REDUCTION and lost <= MAX_LOST * P["mask_out"].sum() and excludes_null:
+            # isolated: it explains significantly more of the fit split than each rival on its path
+            rivals = {k: isolation_p(gains[name], gains[k]) for k in gains if k != name and on[k] == on[name]}
+            confused = sorted(k for k, pk in rivals.items() if pk >= ALPHA)
+            holds = reduction >= MIN_REDUCTION and lost <= MAX_LOST * P["mask_out"].sum() and excludes_null
+            if holds and not confused:
                 findings[name] = Finding(name, "present", pv, screens[name].statistic, 100 * reduction, params,
                                          f"held-out gap {g_cur:.4g} -> {g_new:.4g} on the {on[name]} path "
                                          f"({lost} frames not estimated)", on[name])
@@ -1103,10 +1148,14 @@ def diagnose(ctx: Context, fit_split: str = "val", held_out: str = "test", progr
                 break
             tried.add(name)
             verdict = "absent" if _inside_relevance(c, phi_c[cols[name]], sc_c.cov) else "not_detectable"
+            if holds:   # there, but not told from a rival: not detectable as itself
+                verdict = "not_detectable"
             findings[name] = Finding(name, verdict, pv, screens[name].statistic, 100 * reduction, params,
                                      f"passed the screen; held-out gap {g_cur:.4g} -> {g_new:.4g} on the {on[name]} "
                                      f"path (need {100 * MIN_REDUCTION:.0f} % less), {lost} frames not estimated, "
-                                     f"fitted interval {'excludes' if excludes_null else 'includes'} zero", on[name])
+                                     f"fitted interval {'excludes' if excludes_null else 'includes'} zero"
+                                     + (f", not isolated from {', '.join(f'{k} (p {rivals[k]:.2g})' for k in confused)}"
+                                        if confused else ""), on[name])
         if not added:
             break
         for path, P in st.items():  # the named effect is in the model on every path

@@ -273,6 +273,33 @@ def test_one_sided_screen_of_several_weights_is_calibrated_and_finds_one():
     assert found / 200 > 0.9
 
 
+def test_isolation_tells_an_effect_from_an_unrelated_rival_but_not_from_its_look_alike():
+    """Block noise plus a weak effect in column A (the screen finds it): A is isolated from a
+    rival whose signature is unrelated to A's, and mostly not from one that looks like A
+    (correlation 0.95 frame by frame, as a sensor lag and a hysteresis do on a sinusoidal load):
+    the data seldom say which of the two it is. A signature that is A's, scaled, is never
+    isolated; a block's gain is its share of the one Gauss-Newton step's decrease."""
+    rng = np.random.default_rng(3)
+    n, d, rho = 600, 3, 0.95
+    t, mask = np.arange(n) / 30.0, np.ones(n, bool)
+    apart, told_from_look_alike, screened = 0, 0, 0
+    for k in range(100):
+        a = rng.normal(size=(n, d))
+        look_alike = rho * a + np.sqrt(1 - rho ** 2) * rng.normal(size=(n, d))
+        J = np.stack([a, rng.normal(size=(n, d)), look_alike, 2.0 * a], -1)
+        noise = np.repeat(rng.normal(size=(n // 60 + 1, d)), 60, axis=0)[:n] * rng.normal(size=(n, d))
+        ev = dg.Evaluation(noise - 0.15 * a, J, np.zeros((n, d, 0)), mask)
+        g = [dg.block_gains(ev, [j], t, True, mask) for j in range(4)]
+        np.testing.assert_allclose(g[0].sum(), max(-np.sum(a * ev.r), 0.0) ** 2 / np.sum(a * a), rtol=1e-9)
+        assert dg.isolation_p(g[0], g[3]) == 1.0
+        screened += dg.score_test(ev, [0], t, True, mask, seed=k).p_value < 0.05
+        apart += dg.isolation_p(g[0], g[1], seed=k) < 0.05
+        told_from_look_alike += dg.isolation_p(g[0], g[2], seed=k) < 0.05
+    assert screened >= 95      # 100 measured
+    assert apart >= 90         # 99
+    assert told_from_look_alike <= 45   # 28
+
+
 def test_hysteresis_correction_undoes_a_prandtl_ishlinskii_reading():
     """A reading made by a Prandtl-Ishlinskii operator on the strain (plays at the candidate's
     thresholds, weights summing to 0.3) along loops of several amplitudes and periods of 4-6 s:
