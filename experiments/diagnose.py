@@ -218,6 +218,8 @@ def main(argv=None):
                     help="leave the discretisation candidate out (it trains a reduced chain of the refined mesh)")
     args = ap.parse_args(argv)
     jax.config.update("jax_enable_x64", True)
+    from fem_jax.files import keep_compiled_programs
+    keep_compiled_programs((args.cache or args.out) / "jax_compiled")   # a rerun skips the compilations
     doc, _ = run(args.dataset, args.out, args.seed, args.calibration, args.cache, device=args.device,
                  discretisation=not args.no_discretisation)
     print(json.dumps({"selected": doc["selected"], "ranking": [(f["effect"], f["verdict"]) for f in doc["ranking"]],

@@ -308,6 +308,8 @@ def main(argv=None):
 
     t0 = time.time()
     cache = args.cache or args.out / "cache"
+    from fem_jax.files import keep_compiled_programs
+    keep_compiled_programs(cache / "jax_compiled")
     folder = args.out / "recordings"
     if args.extras or args.record_only:
         record_extras(args.rigs, folder, args.only)

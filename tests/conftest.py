@@ -11,12 +11,9 @@ jax.config.update("jax_enable_x64", True)
 # finger programs: they share them through JAX's persistent cache (keyed by the program, the
 # versions and the flags, so a stale entry is never used). Set in the environment too, for the
 # processes the tests start.
-_COMPILED = pathlib.Path(__file__).resolve().parents[1] / ".pytest_cache" / "jax_compiled"
-os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(_COMPILED))
-os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.2")
-jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
-jax.config.update("jax_persistent_cache_min_compile_time_secs",
-                  float(os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"]))
+from fem_jax.files import keep_compiled_programs  # noqa: E402
+
+keep_compiled_programs(pathlib.Path(__file__).resolve().parents[1] / ".pytest_cache" / "jax_compiled")
 
 
 import contextlib  # noqa: E402
