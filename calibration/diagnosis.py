@@ -548,26 +548,37 @@ def _columns_of(lay: Layout, names) -> np.ndarray:
     return np.concatenate([cols[n] for n in names if n in cols] or [np.zeros(0, int)]).astype(int)
 
 
-@partial(jax.jit, static_argnames=("device", "lay"))
-def _targets_jacobian(reg, device, lay: Layout, phi, train: Session, s: Session, spread, M0):
-    """d targets / d phi (n_v, m, P), by forward mode over only the columns that enter: the
-    regressor's features carry tangents for the readings' few parameters alone, the marker
-    offsets only the ridge profile's training shapes (the strip: 5 of its 29 parameters reach
-    the readings; 3.4 -> 1.4 s warm)."""
-    rd, cm = _columns_of(lay, READING_EFFECTS), _columns_of(lay, CAMERA_EFFECTS)
+@partial(jax.jit, static_argnames=("device", "lay", "columns"))
+def _targets_jacobian(reg, device, lay: Layout, phi, train: Session, s: Session, spread, M0, columns: tuple):
+    """(targets (n_v, m), d targets / d phi[columns] (n_v, m, len(columns))), by forward mode over only the columns
+    that enter: the regressor's features carry tangents for the readings' few parameters alone,
+    the marker offsets only the ridge profile's training shapes (the strip: 9 of its 33
+    parameters reach the readings; a fit of the marker offsets needs no feature tangent)."""
+    cols = np.asarray(columns, int)
+    rd = np.flatnonzero(np.isin(cols, _columns_of(lay, READING_EFFECTS)))    # positions in columns
+    cm = np.flatnonzero(np.isin(cols, _columns_of(lay, CAMERA_EFFECTS)))
     f = lambda ps, pc: _targets_split(reg, device, lay, ps, pc, train, s, spread, M0)
-    J = jnp.zeros(f(phi, phi).shape + (lay.size,))
+    twice = lambda y: (y, y)   # the targets themselves come with a Jacobian's primal work
+    if not (rd.size or cm.size):
+        tg = f(phi, phi)
+        return tg, jnp.zeros(tg.shape + (len(cols),))
+    J, tg = None, None
     if rd.size:
-        J = J.at[..., rd].set(jax.jacfwd(lambda v: f(phi.at[rd].set(v), phi))(phi[rd]))
+        J_rd, tg = jax.jacfwd(lambda v: twice(f(phi.at[cols[rd]].set(v), phi)), has_aux=True)(phi[cols[rd]])
+        J = jnp.zeros(tg.shape + (len(cols),)).at[..., rd].set(J_rd)
     if cm.size:
-        J = J.at[..., cm].set(jax.jacfwd(lambda v: f(phi, phi.at[cm].set(v)))(phi[cm]))
-    return J
+        J_cm, tg = jax.jacfwd(lambda v: twice(f(phi, phi.at[cols[cm]].set(v))), has_aux=True)(phi[cols[cm]])
+        J = (jnp.zeros(tg.shape + (len(cols),)) if J is None else J).at[..., cm].set(J_cm)
+    return tg, J
 
 
-def targets(ctx: Context, phi, name: str, jacobian: bool = False):
-    """Session `name`'s regressor targets (n_v, m) under phi, or their Jacobian (n_v, m, P)."""
-    fn = _targets_jacobian if jacobian else _targets
-    return fn(ctx.reg, ctx.device, ctx.lay, phi, ctx.sessions["train"], ctx.sessions[name], ctx.spread, ctx.M0)
+def targets(ctx: Context, phi, name: str, jacobian: bool = False, columns=None):
+    """Session `name`'s regressor targets (n_v, m) under phi, or (jacobian) the targets and their
+    Jacobian (n_v, m, len(columns)) in the phi columns asked for (default all)."""
+    args = (ctx.reg, ctx.device, ctx.lay, phi, ctx.sessions["train"], ctx.sessions[name], ctx.spread, ctx.M0)
+    if not jacobian:
+        return _targets(*args)
+    return _targets_jacobian(*args, tuple(int(c) for c in (np.arange(ctx.lay.size) if columns is None else columns)))
 
 
 def refined_estimator(est: ch.Estimator) -> ch.Estimator | None:
@@ -629,42 +640,51 @@ class Evaluation(NamedTuple):
     ok: np.ndarray
 
 
-def _chain_outputs(est, red, lay: Layout, phi, nuisance, pad_x, tg, known, dk_all, K: int, jacobian: bool):
+def _chain_outputs(est, red, lay: Layout, phi, nuisance, pad_x, tg, known, dk_all, K: int, jacobian: bool,
+                   columns, T):
     """One reduced chain's estimates of the frames with targets tg (n, m) and known values known
     (n, n_known) (pad_x (n,): their contact points [m]; dk_all (n, P): d known / d phi): markers
-    (n, K, 2) [m], force (n,) [N], ok (n,) converged, and (jacobian) d outputs / d targets
-    (n, d, m) and d outputs / d (nuisance, phi) (n, d, P + 2) through the model's parameters
-    and the known values (the targets' own dependence on phi is the caller's)."""
+    (n, K, 2) [m], force (n,) [N], ok (n,) converged, and (jacobian) the outputs' derivatives
+    along the target directions T (n, m, D_t) (n, d, D_t) and along (nuisance, phi[columns])
+    (n, d, 2 + len(columns)) through the model's parameters and the known values (the targets'
+    own dependence on phi is the caller's)."""
     n, P = len(tg), lay.size
+    sel_cols = np.concatenate([[0, 1], 2 + np.asarray(columns, int)]).astype(int)   # of (nuisance, phi)
     force = est.moving_contact
     d = 2 * K + (1 if force else 0)
     params = model_params(est, lay, phi, nuisance)
     force_pred = np.zeros(n)
     markers = np.zeros((n, K, 2))
     ok = np.zeros(n, bool)
-    dout_dt = np.zeros((n, d, tg.shape[1]))
-    dout_dp = np.zeros((n, d, P + 2))
+    D_t = T.shape[2] if jacobian else 0
+    dout_dt = np.zeros((n, d, D_t))
+    dout_dp = np.zeros((n, d, len(sel_cols)))
     # tangent directions: each target component, the model parameters that move (the nuisance
     # log E, log s and the tilt), and the pressure's time offset through the known value
     dparams = jax.jacfwd(lambda v: model_params(est, lay, v[2:], v[:2]))(jnp.concatenate([nuisance, phi]))
     # the stiffening term at zero weight changes no solution but costs every Newton step its
     # Hessians: the solves leave it out, and it stays in only where its derivative is asked for
+    # (in a Jacobian, kept only where the stiffening's own column is asked for: they are much of its cost)
     stiff = lay.get(phi, "material_stiffening")
     solve_params = params._replace(stiffening=None) if stiff.size and float(stiff[0]) == 0.0 else params
-    if not jacobian:
+    stiff_asked = stiff.size and lay.slices["material_stiffening"].start in set(np.asarray(columns).tolist())
+    if not (jacobian and stiff_asked):
         params, dparams = solve_params, dparams._replace(stiffening=None) if solve_params.stiffening is None else dparams
-    moving = [j for j in range(P + 2) if jacobian and
+    # (positions in sel_cols of) the parameters asked for that move the model, and the known
+    # values' directions among the columns asked for
+    moving = [i for i, j in enumerate(sel_cols) if jacobian and
               any(float(jnp.max(jnp.abs(leaf[..., j]))) > 0 for leaf in jax.tree_util.tree_leaves(dparams))]
-    known_dirs = [j for j in range(dk_all.shape[1]) if np.any(dk_all[:, j] != 0)]
+    columns = np.asarray(columns, int)
+    known_dirs = [i for i, c in enumerate(columns) if dk_all.shape[1] and np.any(dk_all[:, c] != 0)]
     m_t = tg.shape[1]
-    # the directions: the moving parameters' (D_p), then each target component's and the known
+    # the directions: the moving parameters' (D_p), then the target directions' and the known
     # values' (D_i); none without a Jacobian
     D_p = len(moving)
-    D_i = (m_t + len(known_dirs)) if jacobian else 0
+    D_i = (D_t + len(known_dirs)) if jacobian else 0
     groups = ch.contact_groups(est, red, pad_x, n)
     size = max(len(g) for _, g in groups)
     sel = np.zeros((D_p, P + 2))
-    sel[np.arange(D_p), moving] = 1.0
+    sel[np.arange(D_p), sel_cols[moving]] = 1.0
     d_p = jax.tree_util.tree_map(lambda leaf: jnp.tensordot(jnp.asarray(sel), jnp.moveaxis(leaf, -1, 0), 1), dparams)
     for x, g_true in groups:
         # every contact point's frames padded to the largest group's count (repeating its
@@ -677,10 +697,10 @@ def _chain_outputs(est, red, lay: Layout, phi, nuisance, pad_x, tg, known, dk_al
         ng = len(g)
         d_t = np.zeros((D_i, ng, m_t))
         d_k = np.zeros((D_i, ng, known.shape[1]))
-        for j in range(m_t if jacobian else 0):
-            d_t[j, :, j] = 1.0
+        if jacobian:
+            d_t[:D_t] = np.moveaxis(T[g], 2, 0)
         for i, j in enumerate(known_dirs if jacobian else ()):
-            d_k[m_t + i, :, 0] = dk_all[g, j]
+            d_k[D_t + i, :, 0] = dk_all[g, columns[j]]
         lam, mk, dl, dm = _outputs_jvp(rm, spec, params, tg[g], known[g], res, d_p, jnp.asarray(d_t),
                                        jnp.asarray(d_k))
         markers[g_true], force_pred[g_true] = np.asarray(mk)[keep], np.asarray(lam)[keep]
@@ -688,29 +708,32 @@ def _chain_outputs(est, red, lay: Layout, phi, nuisance, pad_x, tg, known, dk_al
             continue
         col = np.asarray(dm).reshape(D_p + D_i, ng, -1)
         col = (np.concatenate([col, np.asarray(dl)[:, :, None]], 2) if force else col)[:, keep]   # (D, n_g, d)
-        dout_dt[g_true] = np.moveaxis(col[D_p:D_p + m_t], 0, 2)
+        dout_dt[g_true] = np.moveaxis(col[D_p:D_p + D_t], 0, 2)
         for i, j in enumerate(moving):
             dout_dp[g_true, :, j] += col[i]
         for i, j in enumerate(known_dirs):
-            dout_dp[g_true, :, 2 + j] += col[D_p + m_t + i]
+            dout_dp[g_true, :, 2 + j] += col[D_p + D_t + i]
     return markers, force_pred, ok, dout_dt, dout_dp
 
 
-def evaluate(ctx: Context, phi, nuisance, name: str, jacobian: bool = True, use_camera_targets: bool = False):
+def evaluate(ctx: Context, phi, nuisance, name: str, jacobian: bool = True, use_camera_targets: bool = False,
+             columns=None):
     """The extended chain on session `name`'s frames with a regressor input, at phi (P,) and
     nuisance (log E, log scale). use_camera_targets: the mechanics alone (the camera's shape
-    vector as the target, no regressor). Returns an Evaluation (J, N None unless jacobian)."""
+    vector as the target, no regressor). columns: the phi columns J is wanted for (default all;
+    a fit needs only its free ones, and fewer columns than target components cost fewer
+    tangents). Returns an Evaluation (J (n_v, d, len(columns)), N None unless jacobian)."""
     lay, s = ctx.lay, ctx.sessions[name]
+    columns = np.arange(lay.size) if columns is None else np.asarray(columns, int)
     rows = s.rows
     phi = jnp.asarray(phi, float)
     nuisance = jnp.asarray(nuisance, float)
     if use_camera_targets:
         tg = nominal_shape_vector(ctx.device, camera_markers(lay, phi, s))[rows]
-        dtg = jax.jacfwd(lambda p: nominal_shape_vector(ctx.device, camera_markers(lay, p, s))[rows])(phi) \
+        dtg = jax.jacfwd(lambda p: nominal_shape_vector(ctx.device, camera_markers(lay, p, s))[rows])(phi)[..., columns] \
             if jacobian else None
     else:
-        tg = targets(ctx, phi, name)
-        dtg = targets(ctx, phi, name, jacobian=True) if jacobian else None   # (n_v, m, P)
+        tg, dtg = targets(ctx, phi, name, jacobian=True, columns=columns) if jacobian else (targets(ctx, phi, name), None)
     cam = camera_markers(lay, phi, s)[rows]
     clamp = lay.get(phi, "clamp_compliance").size > 0
     if clamp:  # the estimator sees the body in its clamped frame: the targets turned back
@@ -718,7 +741,7 @@ def evaluate(ctx: Context, phi, nuisance, name: str, jacobian: bool = True, use_
         th = theta_of(phi)
         tg_w, tg = tg, body_targets(ctx.device, tg, th)
         if jacobian:
-            dth = jax.jacfwd(theta_of)(phi)                                           # (n, P)
+            dth = jax.jacfwd(theta_of)(phi)[:, columns]                               # (n, C)
             lin = lambda a, b: jax.jvp(lambda t_, h_: body_targets(ctx.device, t_, h_), (tg_w, th), (a, b))[1]
             dtg = jax.vmap(lin, in_axes=(2, 1), out_axes=2)(dtg, dth)
     pressure = ctx.device.has_pressure        # a known, measured actuation
@@ -730,8 +753,15 @@ def evaluate(ctx: Context, phi, nuisance, name: str, jacobian: bool = True, use_
     P = lay.size
     dk_all = (np.asarray(jax.jacfwd(lambda p: known_pressure(lay, p, s, lo, hi)[rows])(phi)) if pressure and jacobian
               else np.zeros((n, 0)))
+    # the chain's target directions: the targets' derivatives along the columns themselves where
+    # they are fewer than the target's components, else each component (composed below)
+    m_t = tg.shape[1]
+    along_columns = jacobian and len(columns) < m_t
+    if jacobian:
+        dtg = np.asarray(dtg)
+    T = (dtg if along_columns else np.broadcast_to(np.eye(m_t), (n, m_t, m_t))) if jacobian else None
     chain_out = lambda est, red, jac: _chain_outputs(est, red, lay, phi, nuisance, s.pad_x[rows], tg, known, dk_all,
-                                                     K, jac)
+                                                     K, jac, columns, T)
     markers, force_pred, ok, dout_dt, dout_dp = chain_out(ctx.est, ctx.red, jacobian)
     w = lay.get(phi, "discretisation")
     if w.size:  # the blend with the refined mesh's chain: (1 - w) base + w refined
@@ -745,8 +775,9 @@ def evaluate(ctx: Context, phi, nuisance, name: str, jacobian: bool = True, use_
             force_pred = np.where(ok, (1 - w) * force_pred + w * f_a, force_pred)
             if jacobian:
                 dout_dt, dout_dp = (1 - w) * dout_dt + w * dt_a, (1 - w) * dout_dp + w * dp_a
-        if jacobian:
-            dout_dp[:, :, 2 + lay.slices["discretisation"].start] = delta
+        w_col = np.flatnonzero(columns == lay.slices["discretisation"].start)
+        if jacobian and w_col.size:
+            dout_dp[:, :, 2 + w_col[0]] = delta
     if clamp:  # and the camera sees it turned by theta
         markers_body = jnp.asarray(markers)
         markers = np.asarray(rotate_about_base(ctx.device, markers_body, th))
@@ -767,10 +798,11 @@ def evaluate(ctx: Context, phi, nuisance, name: str, jacobian: bool = True, use_
     scale = np.full(d, 1 / idf.MARKER_SCALE)
     if force:
         scale[-1] = 1 / idf.FORCE_SCALE
-    J = np.einsum("ndm,nmp->ndp", dout_dt, np.asarray(dtg)) + dout_dp[:, :, 2:]
+    J = (dout_dt if along_columns else np.einsum("ndm,nmp->ndp", dout_dt, dtg)) + dout_dp[:, :, 2:]
     if mapped:  # the force model acts on every derivative of the elastic force, plus its own
         through = lambda X: np.asarray(force_model(lay, phi, t_rows, pad_rows, jnp.asarray(_fill_unconverged(X, ok))))
-        J[:, -1] = through(J[:, -1]) + np.asarray(jax.jacfwd(lambda p: force_model(lay, p, t_rows, pad_rows, elastic))(phi))
+        J[:, -1] = through(J[:, -1]) + np.asarray(
+            jax.jacfwd(lambda p: force_model(lay, p, t_rows, pad_rows, elastic))(phi))[:, columns]
         dout_dp[:, -1, :2] = through(dout_dp[:, -1, :2])
     if clamp:  # d(turned markers) = R(theta) d(markers) + R(theta + pi/2) (markers - base) dtheta
         c_, s_ = np.cos(np.asarray(th))[:, None, None], np.sin(np.asarray(th))[:, None, None]
@@ -784,9 +816,9 @@ def evaluate(ctx: Context, phi, nuisance, name: str, jacobian: bool = True, use_
         J[:, :2 * K] = turn(J[:, :2 * K]) + dm_dth.reshape(n, 2 * K, 1) * np.asarray(dth)[:, None, :]
         dout_dp[:, :2 * K, :2] = turn(dout_dp[:, :2 * K, :2])
     dcam = np.asarray(jax.jacfwd(lambda p: camera_markers(lay, p, s)[rows])(phi)).reshape(n, 2 * K, P)
-    J[:, :2 * K] -= dcam
+    J[:, :2 * K] -= dcam[..., columns]
     if force:
-        J[:, -1] -= np.asarray(jax.jacfwd(lambda p: measured_force(lay, p, s)[rows])(phi))
+        J[:, -1] -= np.asarray(jax.jacfwd(lambda p: measured_force(lay, p, s)[rows])(phi))[:, columns]
     J *= scale[None, :, None]
     N = dout_dp[:, :, :2] * scale[None, :, None]
     return Evaluation(r, J, N, ok)
@@ -936,8 +968,9 @@ def mean_square(ev: Evaluation, mask) -> float:
 def fit(evaluate_fn, phi0, nuisance0, free_cols, nonneg_cols, name: str, mask, fit_nuisance: bool):
     """Gauss-Newton (Levenberg-damped) on the parameters free_cols of phi, and the nuisance if
     fit_nuisance, minimising 1/2 sum |r|^2 over the masked frames of session `name`;
-    nonneg_cols are clipped at 0. evaluate_fn(phi, nuisance, name) -> Evaluation (e.g.
-    `evaluate` bound to a context, weighted). Returns (phi, nuisance, last Evaluation).
+    nonneg_cols are clipped at 0. evaluate_fn(phi, nuisance, name, jacobian=, columns=) ->
+    Evaluation (e.g. `evaluate` bound to a context, weighted). Returns (phi, nuisance, last
+    Evaluation, its J over free_cols alone).
 
     A trial point is compared with the current one on the frames both estimate, and may leave
     at most MAX_LOST of the masked frames unestimated in all: a frame whose targets the body
@@ -945,11 +978,11 @@ def fit(evaluate_fn, phi0, nuisance0, free_cols, nonneg_cols, name: str, mask, f
     an estimate, and refusing every step that loses one stalled the fit at its start (0.6 mm
     offsets, 92 of 577 frames lost at the first full step, fitted as 2e-7 m)."""
     phi, nu = np.array(phi0, float), np.array(nuisance0, float)
-    ev = evaluate_fn(phi, nu, name)
+    ev = evaluate_fn(phi, nu, name, columns=free_cols)
     damp = 1e-3
     for it in range(FIT_ITERS):
         m = mask & ev.ok
-        A = ev.J[m][..., free_cols]
+        A = ev.J[m]
         if fit_nuisance:
             A = np.concatenate([A, ev.N[m]], -1)
         A = A.reshape(-1, A.shape[-1])
@@ -962,6 +995,12 @@ def fit(evaluate_fn, phi0, nuisance0, free_cols, nonneg_cols, name: str, mask, f
         low[:len(free_cols)] = np.where(np.isin(free_cols, nonneg_cols), -phi[free_cols], -np.inf)
         while True:  # trial points without their Jacobian: only an accepted one needs it
             step = _damped_bounded_step(A, b, damp * D, low)
+            # a step whose linear model gains less than the convergence test's share cannot pass
+            # it: more damping only shrinks it (on a recording without a time offset its fit
+            # tried 11 ever-smaller steps, 10 s each, then stopped where it began)
+            if np.sum(b ** 2) - np.sum((b - A @ step) ** 2) < 1e-6 * np.sum(b ** 2):
+                c_trial, c_here = np.inf, 0.0
+                break
             trial, trial_nu = phi.copy(), nu.copy()
             trial[free_cols] += step[:len(free_cols)]
             trial[nonneg_cols] = np.maximum(trial[nonneg_cols], 0.0)   # rounding at the bound
@@ -979,7 +1018,7 @@ def fit(evaluate_fn, phi0, nuisance0, free_cols, nonneg_cols, name: str, mask, f
             break
         converged = c_here - c_trial < 1e-6 * c_here
         phi, nu, damp = trial, trial_nu, max(damp / 10, 1e-6)
-        ev = evaluate_fn(phi, nu, name)
+        ev = evaluate_fn(phi, nu, name, columns=free_cols)
         if converged:
             break
     return phi, nu, ev
@@ -1127,7 +1166,9 @@ def diagnose(ctx: Context, fit_split: str = "val", held_out: str = "test", progr
             m = P["mask_out"] & ev_o.ok
             g_new, g_cur = float(np.mean(ev_o.r[m] ** 2)), float(np.mean(P["ev_out"].r[m] ** 2))
             reduction = 1.0 - g_new / g_cur
-            sc_c = score_test(ev_c, cols[name], t_fit, False, P["mask_fit"] & ev_c.ok)
+            k = ev_c.J.shape[-1]   # the fit's J: the selected effects' columns, then this one's
+            own = np.arange(k - len(cols[name]), k)
+            sc_c = score_test(ev_c, own, t_fit, False, P["mask_fit"] & ev_c.ok)
             # the interval of the fitted value: the sandwich at the fit (its u is ~0 there)
             params = _param_report(c, phi_c[cols[name]], sc_c.cov)
             lost = int((~ev_o.ok & P["mask_out"]).sum())  # frames the extended model no longer estimates
@@ -1143,7 +1184,8 @@ def diagnose(ctx: Context, fit_split: str = "val", held_out: str = "test", progr
                                          f"({lost} frames not estimated)", on[name])
                 selected.append(name)
                 phi, nu = phi_c, nu_c
-                P["ev_fit"], P["ev_out"] = ev_c, ev_o   # its own path's evaluations at the fit: already made
+                # the next screens need every column at the fit (the fit's own had its free ones)
+                P["ev_fit"], P["ev_out"] = P["ev_of"](phi, nu, fit_split), ev_o
                 added = True
                 break
             tried.add(name)

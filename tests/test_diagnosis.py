@@ -156,6 +156,31 @@ def test_score_gradient_matches_central_differences(strip_ctx):
     _gradient_check(ctx, phi, [delay], TIME_OFFSET_RTOL)
 
 
+def test_a_fits_jacobian_over_its_columns_is_the_full_ones(strip_ctx):
+    """A fit asks for its free columns only: fewer than the target's components (the time
+    offset and the tilt: the targets' own derivatives as the chain's tangents), more (the marker
+    offsets: each component's, composed), and the stiffening at its null (its terms, which cost
+    most of a Jacobian, kept for its own column alone) -- each equal to those columns of the full
+    Jacobian, at a point where the readings and the tilt are moved."""
+    *_, ctx = strip_ctx
+    ctx, sl = _thinned(ctx, 8), ctx.lay.slices
+    phi = np.zeros(ctx.lay.size)
+    for name, v in {"sensor_hysteresis": [0.0, 0.02, 0.0, 0.0, 0.0], "time_offset": [0.004], "gravity": [2.0]}.items():
+        phi[sl[name]] = v
+    full = dg.evaluate(ctx, phi, ctx.nuisance0, "val")
+    for cols in ([sl["time_offset"].start, sl["gravity"].start], np.arange(sl["marker_offsets"].start, sl["marker_offsets"].stop),
+                 [sl["material_stiffening"].start]):
+        ev = dg.evaluate(ctx, phi, ctx.nuisance0, "val", columns=cols)
+        # the targets come from another compiled program (the asked columns' forward mode): they,
+        # and so the residuals, differ in rounding (2e-11 of the largest measured, as a plain
+        # evaluation's do), the Jacobians by up to 1.2e-9 (the stiffening's column)
+        np.testing.assert_allclose(ev.r, full.r, rtol=0, atol=1e-9 * np.abs(full.r).max())
+        np.testing.assert_allclose(ev.J, full.J[..., cols], rtol=0, atol=1e-8 * np.abs(full.J[..., cols]).max())
+        # the nuisance's directions through a tangent without the stiffening's zero-weighted terms
+        # differ in rounding only (up to 1.3e-6 of the largest measured)
+        np.testing.assert_allclose(ev.N, full.N, rtol=0, atol=1e-5 * np.abs(full.N).max())
+
+
 def test_where_slices_partition_the_frames_and_coverage_marks_extrapolation(strip_ctx):
     """Every dimension of "where" puts each frame in exactly one slice; no training frame lies
     outside the training range, and readings far above it are all outside."""
@@ -404,7 +429,7 @@ def test_fit_steps_past_frames_it_may_lose_and_no_further():
     n, d = 100, 2
     J = np.random.default_rng(1).normal(size=(n, d, 1))
     for lost, want in ((1, 1.0), (10, None)):
-        def evaluate_fn(phi, nu, name, jacobian=True, lost=lost):
+        def evaluate_fn(phi, nu, name, jacobian=True, columns=None, lost=lost):
             ok = np.ones(n, bool)
             ok[:lost] = phi[0] <= 0.5
             return dg.Evaluation(J[..., 0] * (phi[0] - 1.0), J if jacobian else None, np.zeros((n, d, 0)), ok)
