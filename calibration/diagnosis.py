@@ -649,7 +649,8 @@ def _chain_outputs(est, red, lay: Layout, phi, nuisance, pad_x, tg, known, dk_al
     (n, d, 2 + len(columns)) through the model's parameters and the known values (the targets'
     own dependence on phi is the caller's)."""
     n, P = len(tg), lay.size
-    sel_cols = np.concatenate([[0, 1], 2 + np.asarray(columns, int)]).astype(int)   # of (nuisance, phi)
+    columns = np.asarray(columns, int)
+    sel_cols = np.concatenate([[0, 1], 2 + columns]).astype(int)   # of (nuisance, phi)
     force = est.moving_contact
     d = 2 * K + (1 if force else 0)
     params = model_params(est, lay, phi, nuisance)
@@ -667,14 +668,13 @@ def _chain_outputs(est, red, lay: Layout, phi, nuisance, pad_x, tg, known, dk_al
     # (in a Jacobian, kept only where the stiffening's own column is asked for: they are much of its cost)
     stiff = lay.get(phi, "material_stiffening")
     solve_params = params._replace(stiffening=None) if stiff.size and float(stiff[0]) == 0.0 else params
-    stiff_asked = stiff.size and lay.slices["material_stiffening"].start in set(np.asarray(columns).tolist())
+    stiff_asked = stiff.size and bool(np.isin(lay.slices["material_stiffening"].start, columns))
     if not (jacobian and stiff_asked):
         params, dparams = solve_params, dparams._replace(stiffening=None) if solve_params.stiffening is None else dparams
     # (positions in sel_cols of) the parameters asked for that move the model, and the known
     # values' directions among the columns asked for
     moving = [i for i, j in enumerate(sel_cols) if jacobian and
               any(float(jnp.max(jnp.abs(leaf[..., j]))) > 0 for leaf in jax.tree_util.tree_leaves(dparams))]
-    columns = np.asarray(columns, int)
     known_dirs = [i for i, c in enumerate(columns) if dk_all.shape[1] and np.any(dk_all[:, c] != 0)]
     m_t = tg.shape[1]
     # the directions: the moving parameters' (D_p), then the target directions' and the known
@@ -969,8 +969,8 @@ def fit(evaluate_fn, phi0, nuisance0, free_cols, nonneg_cols, name: str, mask, f
     """Gauss-Newton (Levenberg-damped) on the parameters free_cols of phi, and the nuisance if
     fit_nuisance, minimising 1/2 sum |r|^2 over the masked frames of session `name`;
     nonneg_cols are clipped at 0. evaluate_fn(phi, nuisance, name, jacobian=, columns=) ->
-    Evaluation (e.g. `evaluate` bound to a context, weighted). Returns (phi, nuisance, last
-    Evaluation, its J over free_cols alone).
+    Evaluation (e.g. `evaluate` bound to a context, weighted). Returns (phi, nuisance, the last
+    Evaluation), that Evaluation's J over free_cols alone.
 
     A trial point is compared with the current one on the frames both estimate, and may leave
     at most MAX_LOST of the masked frames unestimated in all: a frame whose targets the body
