@@ -108,6 +108,9 @@ from .frames import base_point, nominal_shape_vector
 BLOCK_S = 2.0  # [s] correlation blocks of the score's variance and of the bootstrap
 ALPHA = 0.05  # family-wise level of the screen (Bonferroni over the candidates tested)
 MIN_REDUCTION = 0.03  # a present effect cuts the held-out mean squared gap by at least 3 %
+# a held-out gap of which more than this share lies on frames outside the readings' training range
+# is reported as the training data's reach, not an unmodelled effect (`coverage_note`)
+COVERAGE_SHARE = 0.5
 RIDGE = 1e-2  # the output layer's profile: ridge weight relative to mean feature energy
 RELAX_TAU_S = 5.0  # [s] the relaxation's time constant (carbon-ink gauges: seconds)
 GRAVITY = 9.81  # [m/s^2]
@@ -1286,6 +1289,20 @@ def slices(ctx: Context, name: str) -> dict:
     outside = _outside_training_range(ctx, s)
     out["coverage"] = {"inside training range": ~outside, "outside training range": outside}
     return out
+
+
+def coverage_note(where_base: dict) -> str | None:
+    """A sentence when more than COVERAGE_SHARE of the held-out gap (`where`'s base shares) lies on
+    frames outside the readings' training range, else None. There the regressor extrapolates: no
+    candidate of the model's physics is what the gap asks for, more varied training motions are
+    (strip lab seed 2: 94 % of its gap on 16 % of its frames, 3.5x the other no-effect runs')."""
+    out = where_base["coverage"]["outside training range"]
+    if out["share"] <= COVERAGE_SHARE:
+        return None
+    return (f"{100 * out['share']:.0f} % of the held-out gap [90 % interval {100 * out['ci90'][0]:.0f}-"
+            f"{100 * out['ci90'][1]:.0f} %] lies on the {100 * out['frames']:.0f} % of its frames whose readings are "
+            f"outside the training range: there the regressor extrapolates. That part of the gap is the training "
+            f"data's reach, not an unmodelled effect: calibrate on motions that cover the held-out ones.")
 
 
 def where(ctx: Context, ev: Evaluation, mask, name: str, ev_mech: Evaluation | None = None, seed: int = 0) -> dict:

@@ -97,6 +97,7 @@ def report_md(result, where_base, meta) -> str:
              f"({100 * (1 - result['gap_final'] / result['gap_base']):.1f} % less) with "
              f"{', '.join(result['selected']) or 'no effect named'}; mean marker error "
              f"{meta['marker_err_mm_base']:.3f} -> {meta['marker_err_mm_final']:.3f} mm.", "",
+             *([f"**Coverage.** {meta['coverage_note']}", ""] if meta.get("coverage_note") else []),
              *[f"Held-out gap on the {k} path: {v['gap_base']:.4g} -> {v['gap_final']:.4g}." for k, v in
                result["paths"].items() if k != "chain"], "",
              "| effect | path | verdict | p (score test) | held-out gap reduction | parameters (95 % interval) |",
@@ -183,7 +184,7 @@ def run(dataset: Path, out: Path, seed: int = 0, calibration: Path | None = None
                                                                                     "scale": float(np.exp(mp.log_scale))},
             "marker_err_mm_base": unweighted(base), "marker_err_mm_final": unweighted(final),
             **({"force_err_n_base": force_err(base), "force_err_n_final": force_err(final)} if est.moving_contact else {}),
-            "wall_s": time.time() - t0}
+            "coverage_note": dg.coverage_note(where_base), "wall_s": time.time() - t0}
     doc = {"ranking": [{k: f[k] for k in ("effect", "verdict", "gap_reduction_pct", "params", "p_value", "statistic",
                                           "note", "path")} for f in result["ranking"]],
            "where": {"base": where_base, "with_named_effects": where_final},

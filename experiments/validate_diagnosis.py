@@ -6,7 +6,7 @@ against the lab's truth (a benchmark; run it in the background).
 
 Step 0 (--extras): the recordings the bundle lacks, made with the lab into OUT/recordings/ (kept and
 reused; `extra_plan`, fixed before any run): the no-effect condition at lab seeds 1-4, every effect
-at twice its realistic magnitude (`doubled`), a pair of effects at twice theirs, and a 5-minute
+at twice and four times its realistic magnitude (`magnified`), a pair of effects at twice theirs, and a 5-minute
 recording with sensor drift on. Every recording under OUT/recordings/ is part of steps 1 and 2.
 Step 1 (blind): `experiments.diagnose.run` on each bundled recording of the rigs (datasets/<rig>_*,
 the tracker's clip sets excepted), on the extra recordings, and on the no-effect recording with
@@ -72,26 +72,29 @@ def location(doc, none_doc) -> str | None:
 # 5-minute drift recording (a per-minute drift is invisible in the bundle's 20-60 s sessions)
 LAB_SEEDS = (1, 2, 3, 4)
 PAIRS = {"strip": ("marker_offsets", "sensor_hysteresis"), "finger": ("ft_bias_drift", "sensor_hysteresis")}
+# twice the realistic magnitude (the issue's), and four times: at 2x no strip effect but the marker
+# offsets moved the held-out gap by more than the regressor's own seed-to-seed spread (session 23)
+MAGNIFICATIONS = (2, 4)
 DRIFT_SESSIONS = {"strip": {"train": 60.0, "val": 120.0, "test": 120.0},
                   "finger": {"sweep": 16.0, "train": 40.0, "val": 122.0, "test": 122.0}}
 
 
-def doubled(params: dict) -> dict:
-    """An effect's parameters at twice its magnitude: amplitudes, widths, offsets and angles
-    doubled; time constants kept; a stiffness ("k_*") halved (twice the compliance); a factor
-    ("scale") twice as far from 1; Prony weights doubled at their time constants."""
+def magnified(params: dict, k: float) -> dict:
+    """An effect's parameters at k times its magnitude: amplitudes, widths, offsets and angles
+    times k; time constants kept; a stiffness ("k_*") over k (k times the compliance); a factor
+    ("scale") k times as far from 1; Prony weights times k at their time constants."""
     out = {}
     for name, v in params.items():
         if name.endswith("tau_s"):
             out[name] = v
         elif name.startswith("k_"):
-            out[name] = v / 2
+            out[name] = v / k
         elif name == "scale":
-            out[name] = 1 + 2 * (v - 1)
+            out[name] = 1 + k * (v - 1)
         elif name == "prony":
-            out[name] = [[2 * g, tau] for g, tau in v]
+            out[name] = [[k * g, tau] for g, tau in v]
         else:
-            out[name] = 2 * v
+            out[name] = k * v
     return out
 
 
@@ -100,9 +103,10 @@ def extra_plan(rig: str) -> list:
     from experiments.lab import config as lc
 
     plan = [(f"{rig}_none_lab{k}", lc.make_config(rig, (), k)) for k in LAB_SEEDS]
-    twice = lambda effects: {e: doubled(lc.REALISTIC[e]) for e in effects}
-    plan += [(f"{rig}_{e}_x2", lc.make_config(rig, (e,), 0, overrides=twice([e]))) for e in lc.APPLIES[rig]]
-    plan.append((f"{rig}_pair_x2", lc.make_config(rig, PAIRS[rig], 0, overrides=twice(PAIRS[rig]))))
+    at = lambda effects, k: {e: magnified(lc.REALISTIC[e], k) for e in effects}
+    plan += [(f"{rig}_{e}_x{k}", lc.make_config(rig, (e,), 0, overrides=at([e], k)))
+             for k in MAGNIFICATIONS for e in lc.APPLIES[rig]]
+    plan.append((f"{rig}_pair_x2", lc.make_config(rig, PAIRS[rig], 0, overrides=at(PAIRS[rig], 2))))
     plan.append((f"{rig}_sensor_drift_5min", lc.make_config(rig, ("sensor_drift",), 0, DRIFT_SESSIONS[rig])))
     # instrument-only effects first: within one process they reuse the no-effect solves
     return sorted(plan, key=lambda p: any(e in lc.MECHANICAL for e in p[1].effects))

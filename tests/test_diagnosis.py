@@ -90,7 +90,8 @@ def _tight(ctx):
 
 def _gradient_check(ctx, point, directions, rtol):
     """u . e (u = sum J^T r at point) against the central difference of 1/2 sum |r|^2 along each
-    direction e, on the frames estimated at the point and at both ends."""
+    direction e, on the frames estimated at the point and at both ends; returns the evaluation at
+    the point."""
     ev = dg.evaluate(ctx, point, ctx.nuisance0, "val")
     for e in directions:
         plus, minus = (dg.evaluate(ctx, point + sg * e, ctx.nuisance0, "val", jacobian=False) for sg in (1, -1))
@@ -99,6 +100,7 @@ def _gradient_check(ctx, point, directions, rtol):
         u = np.einsum("ndp,nd->p", ev.J[m], ev.r[m])
         fd = 0.25 * (np.sum(plus.r[m] ** 2) - np.sum(minus.r[m] ** 2))
         assert abs(float(u @ e) - fd) <= rtol * abs(fd), (u @ e, fd, np.flatnonzero(e))
+    return ev
 
 
 # The steps, from sweeps of each parameter's step (CHANGELOG). Every parameter that reaches the
@@ -120,7 +122,10 @@ GRADIENT_RTOL = 1e-5
 def test_score_gradient_matches_central_differences(strip_ctx):
     """u = sum J^T r is the gradient of 1/2 sum |r|^2 in every kind of parameter: through the
     sensor model, the regressor's refitted output layer, the reduced estimator's implicit
-    derivative, the gravity load and the camera's offsets."""
+    derivative, the gravity load and the camera's offsets. And a fit's Jacobian over its free
+    columns alone is those columns of the full one: fewer columns than the targets' components
+    (the chain's tangents the targets' own derivatives), more (each component's, composed), with
+    the stiffening's column (its terms kept for it alone) and without."""
     *_, ctx = strip_ctx
     sl = ctx.lay.slices
     phi = np.zeros(ctx.lay.size)
@@ -152,32 +157,17 @@ def test_score_gradient_matches_central_differences(strip_ctx):
         jv = np.asarray(jax.jvp(log_r, (jnp.asarray(phi),), (jnp.asarray(delay),))[1])
         fd = 0.5 * np.asarray(log_r(jnp.asarray(phi + delay)) - log_r(jnp.asarray(phi - delay)))
         assert np.abs(jv - fd).max() <= 2e-6 * np.abs(fd).max(), (name, np.abs(jv - fd).max(), np.abs(fd).max())
-    _gradient_check(ctx, phi, directions + [plays, tilt], GRADIENT_RTOL)
+    full = _gradient_check(ctx, phi, directions + [plays, tilt], GRADIENT_RTOL)
     _gradient_check(ctx, phi, [delay], TIME_OFFSET_RTOL)
-
-
-def test_a_fits_jacobian_over_its_columns_is_the_full_ones(strip_ctx):
-    """A fit asks for its free columns only: fewer than the target's components (the time
-    offset and the tilt: the targets' own derivatives as the chain's tangents), more (the marker
-    offsets: each component's, composed), and the stiffening at its null (its terms, which cost
-    most of a Jacobian, kept for its own column alone) -- each equal to those columns of the full
-    Jacobian, at a point where the readings and the tilt are moved."""
-    *_, ctx = strip_ctx
-    ctx, sl = _thinned(ctx, 8), ctx.lay.slices
-    phi = np.zeros(ctx.lay.size)
-    for name, v in {"sensor_hysteresis": [0.0, 0.02, 0.0, 0.0, 0.0], "time_offset": [0.004], "gravity": [2.0]}.items():
-        phi[sl[name]] = v
-    full = dg.evaluate(ctx, phi, ctx.nuisance0, "val")
-    for cols in ([sl["time_offset"].start, sl["gravity"].start], np.arange(sl["marker_offsets"].start, sl["marker_offsets"].stop),
-                 [sl["material_stiffening"].start]):
+    for cols in ([sl["time_offset"].start, sl["gravity"].start, sl["material_stiffening"].start],
+                 np.arange(sl["marker_offsets"].start, sl["marker_offsets"].stop)):
         ev = dg.evaluate(ctx, phi, ctx.nuisance0, "val", columns=cols)
         # the targets come from another compiled program (the asked columns' forward mode): they,
-        # and so the residuals, differ in rounding (2e-11 of the largest measured, as a plain
-        # evaluation's do), the Jacobians by up to 1.2e-9 (the stiffening's column)
+        # and so the residuals, differ in rounding (2e-10 of the largest measured), the Jacobians
+        # by up to 1.5e-10, the nuisance's directions by 5.3e-6 (with the stiffening's column) and
+        # 4.6e-8 (without: a tangent without its zero-weighted terms)
         np.testing.assert_allclose(ev.r, full.r, rtol=0, atol=1e-9 * np.abs(full.r).max())
         np.testing.assert_allclose(ev.J, full.J[..., cols], rtol=0, atol=1e-8 * np.abs(full.J[..., cols]).max())
-        # the nuisance's directions through a tangent without the stiffening's zero-weighted terms
-        # differ in rounding only (up to 1.3e-6 of the largest measured)
         np.testing.assert_allclose(ev.N, full.N, rtol=0, atol=1e-5 * np.abs(full.N).max())
 
 
@@ -256,6 +246,19 @@ def test_blind_strip_no_effect_names_nothing(tmp_path, strip_chain_cache):
                           discretisation=False)
     assert [f["effect"] for f in doc["ranking"] if f["verdict"] == "present"] == []
     assert doc["gap_final"] == doc["gap_base"]
+
+
+def test_coverage_note_only_when_most_of_the_gap_is_extrapolation():
+    """The report blames the training data's reach only when the frames outside its range hold
+    more than COVERAGE_SHARE of the held-out gap, and says how much and on how many frames."""
+    cell = lambda share, frames: {"share": share, "ci90": [share - 0.1, share + 0.05], "frames": frames,
+                                  "excess": share / frames}
+    where = lambda share, frames: {"coverage": {"inside training range": cell(1 - share, 1 - frames),
+                                                "outside training range": cell(share, frames)}}
+    note = dg.coverage_note(where(0.94, 0.16))
+    assert note is not None and "94 %" in note and "16 %" in note
+    assert dg.coverage_note(where(dg.COVERAGE_SHARE, 0.16)) is None
+    assert dg.coverage_note(where(0.3, 0.02)) is None
 
 
 def test_score_test_sign_flip_null_is_calibrated():
