@@ -127,6 +127,13 @@ MAX_EFFECTS = 4  # forward selection stops after this many present effects
 # frames both models estimate): frames at the edge of the reduced model's training box move in
 # and out of it with the targets (the base already loses ~1 % of the strip's test frames)
 MAX_LOST = 0.05
+# the base model must estimate at least this share of the fit and held-out frames: a diagnosis
+# of what it fails on is no diagnosis (`NotEstimated`)
+MIN_ESTIMATED = 0.5
+
+
+class NotEstimated(RuntimeError):
+    """The calibrated base model estimates too few frames of a split to diagnose it."""
 # where each effect acts (the "where" dimension its residual should stand out in), fixed before
 # any validation run: the location check of experiments.validate_diagnosis
 EXPECTED_DIMENSION = {
@@ -756,13 +763,15 @@ def evaluate(ctx: Context, phi, nuisance, name: str, jacobian: bool = True, use_
     P = lay.size
     dk_all = (np.asarray(jax.jacfwd(lambda p: known_pressure(lay, p, s, lo, hi)[rows])(phi)) if pressure and jacobian
               else np.zeros((n, 0)))
-    # the chain's target directions: the targets' derivatives along the columns themselves where
-    # they are fewer than the target's components, else each component (composed below)
+    # the chain's target directions: the targets' derivatives along the columns that move them
+    # (a marker offset or the tilt moves none: no tangent) where those are fewer than the
+    # target's components, else each component (composed below)
     m_t = tg.shape[1]
-    along_columns = jacobian and len(columns) < m_t
     if jacobian:
         dtg = np.asarray(dtg)
-    T = (dtg if along_columns else np.broadcast_to(np.eye(m_t), (n, m_t, m_t))) if jacobian else None
+        moved = np.flatnonzero(np.any(dtg != 0, axis=(0, 1)))
+    along_columns = jacobian and len(moved) < m_t
+    T = (dtg[..., moved] if along_columns else np.broadcast_to(np.eye(m_t), (n, m_t, m_t))) if jacobian else None
     chain_out = lambda est, red, jac: _chain_outputs(est, red, lay, phi, nuisance, s.pad_x[rows], tg, known, dk_all,
                                                      K, jac, columns, T)
     markers, force_pred, ok, dout_dt, dout_dp = chain_out(ctx.est, ctx.red, jacobian)
@@ -801,7 +810,11 @@ def evaluate(ctx: Context, phi, nuisance, name: str, jacobian: bool = True, use_
     scale = np.full(d, 1 / idf.MARKER_SCALE)
     if force:
         scale[-1] = 1 / idf.FORCE_SCALE
-    J = (dout_dt if along_columns else np.einsum("ndm,nmp->ndp", dout_dt, dtg)) + dout_dp[:, :, 2:]
+    if along_columns:
+        J = dout_dp[:, :, 2:].copy()
+        J[..., moved] += dout_dt
+    else:
+        J = np.einsum("ndm,nmp->ndp", dout_dt, dtg) + dout_dp[:, :, 2:]
     if mapped:  # the force model acts on every derivative of the elastic force, plus its own
         through = lambda X: np.asarray(force_model(lay, phi, t_rows, pad_rows, jnp.asarray(_fill_unconverged(X, ok))))
         J[:, -1] = through(J[:, -1]) + np.asarray(
@@ -1077,16 +1090,28 @@ def path_of(ctx: Context, cand: Candidate) -> str:
     return MECHANICS if cand.mechanical and ctx.est.moving_contact and ctx.sessions["val"].force.size else CHAIN
 
 
+def _estimated(ev: Evaluation, name: str, path: str) -> Evaluation:
+    """ev, if the base model estimated at least MIN_ESTIMATED of session `name`'s frames."""
+    if ev.ok.mean() < MIN_ESTIMATED:
+        raise NotEstimated(
+            f"the calibrated model ({path} path) estimates {int(ev.ok.sum())} of {len(ev.ok)} frames of session "
+            f"'{name}' (at least {MIN_ESTIMATED:.0%} needed): its targets are shapes the reduced estimator cannot "
+            f"reach. The calibration does not describe this recording (e.g. markers far from where the device "
+            f"file puts them, another body): nothing can be ranked against it.")
+    return ev
+
+
 def _base(ctx: Context, fit_split: str, held_out: str, path: str = CHAIN):
     """The base model's (phi, nuisance, weights sw, weighted evaluate_fn, fit-split evaluation
     with Jacobians, held-out evaluation) on `path`; sw from the base fit-split residual
     (`weighted`)."""
     phi, nu = np.zeros(ctx.lay.size), np.asarray(ctx.nuisance0, float)
     camera = path == MECHANICS
-    ev_fit = evaluate(ctx, phi, nu, fit_split, use_camera_targets=camera)
+    ev_fit = _estimated(evaluate(ctx, phi, nu, fit_split, use_camera_targets=camera), fit_split, path)
     sw = 1.0 / np.sqrt(np.mean(ev_fit.r[ev_fit.ok] ** 2, axis=0))
     ev_of = lambda *a, **k: weighted(evaluate(ctx, *a, use_camera_targets=camera, **k), sw)
-    return phi, nu, sw, ev_of, weighted(ev_fit, sw), ev_of(phi, nu, held_out, jacobian=False)
+    ev_out = _estimated(ev_of(phi, nu, held_out, jacobian=False), held_out, path)
+    return phi, nu, sw, ev_of, weighted(ev_fit, sw), ev_out
 
 
 def reduction_with(ctx: Context, names, fit_split: str = "val", held_out: str = "test") -> tuple[float, np.ndarray]:

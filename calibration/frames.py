@@ -2,7 +2,11 @@
 
 Frames are taken at the camera's instants (30 Hz), as the paper does ("downsampled to 30 Hz to
 synchronize with the vision measurements"): the sensor board's resistances, the pressure and
-the force-torque reading are linearly interpolated to each camera timestamp. Marker pixels go
+the force-torque reading are linearly interpolated to each camera timestamp; camera frames
+outside a stream's span (more than EDGE_S beyond its ends: streams start and stop at different
+instants, and a lagging camera's last frames come after the board's last sample) are dropped,
+with a warning, and a recording whose streams share under MIN_OVERLAP of the camera's span is
+refused (a broken clock, not a late start). Marker pixels go
 to metres in the bending plane through the rig's camera calibration (calibration.tracker), and
 the base reference marker is taken as coincident with the model's base point (the paper's
 convention), which fixes the camera-to-model translation.
@@ -20,6 +24,7 @@ neighbours; the base point is the first polyline vertex.
 """
 from __future__ import annotations
 
+import warnings
 from typing import NamedTuple
 
 import jax
@@ -55,10 +60,11 @@ def base_point(device: dv.Device) -> np.ndarray:
     return np.array([0.0, device.point_sets["markers"][0, 2]])
 
 
-def _interp(t, ts, values, what):
-    if t[0] < ts[0] - 0.1 or t[-1] > ts[-1] + 0.1:
-        raise DatasetError(f"{what}: stream covers [{ts[0]:.3f}, {ts[-1]:.3f}] s but the camera "
-                           f"needs [{t[0]:.3f}, {t[-1]:.3f}] s")
+EDGE_S = 0.1  # [s] a stream is held at its end value at most this far beyond it
+MIN_OVERLAP = 0.9  # of the camera's time span, that every stream must cover
+
+
+def _interp(t, ts, values):
     values = np.asarray(values, float)
     if values.ndim == 1:
         return np.interp(t, ts, values)
@@ -73,10 +79,23 @@ def aligned_frames(rec: Recording, camera: dict, device: dv.Device) -> Frames:
     xz = pixels_to_plane(calib, cam["markers_px"])                      # (n, m, 2)
     base = np.median(pixels_to_plane(calib, cam["base_px"]), axis=0)   # the base does not move
     markers = xz - base + base_point(device)
-    R = _interp(t, rec.streams["sensor"]["t"], rec.resistance_ohm, f"{rec.path}/sensor")
-    pressure = (_interp(t, rec.streams["pressure"]["t"], rec.streams["pressure"]["pressure_pa"], f"{rec.path}/pressure")
+    others = [k for k in ("sensor", "pressure", "force") if k in rec.streams]
+    keep = np.ones(len(t), bool)
+    for k in others:
+        ts = rec.streams[k]["t"]
+        inside = (t >= ts[0] - EDGE_S) & (t <= ts[-1] + EDGE_S)
+        if inside.sum() < 2 or t[inside][-1] - t[inside][0] < MIN_OVERLAP * (t[-1] - t[0]):
+            raise DatasetError(f"{rec.path}/{k}: stream covers [{ts[0]:.3f}, {ts[-1]:.3f}] s but the camera "
+                               f"needs [{t[0]:.3f}, {t[-1]:.3f}] s (less than {MIN_OVERLAP:.0%} of it in common)")
+        keep &= inside
+    if not keep.all():
+        warnings.warn(f"{rec.path}: {int((~keep).sum())} of {len(t)} camera frames lie outside the "
+                      f"{'/'.join(others)} streams' span and are left out", stacklevel=2)
+        t, markers = t[keep], markers[keep]
+    R = _interp(t, rec.streams["sensor"]["t"], rec.resistance_ohm)
+    pressure = (_interp(t, rec.streams["pressure"]["t"], rec.streams["pressure"]["pressure_pa"])
                 if "pressure" in rec.streams else np.zeros_like(t))
-    force = (_interp(t, rec.streams["force"]["t"], rec.streams["force"]["force_n"], f"{rec.path}/force")
+    force = (_interp(t, rec.streams["force"]["t"], rec.streams["force"]["force_n"])
              if "force" in rec.streams else np.full_like(t, np.nan))
     contacts = rec.meta.get("contacts") or []
     pads = tuple(sorted({float(c["pad_x_m"]) for c in contacts}))

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
 from pathlib import Path
 
@@ -167,7 +168,16 @@ def run(dataset: Path, out: Path, seed: int = 0, calibration: Path | None = None
     say = (lambda m: print(f"[diagnose {time.time() - t0:6.1f} s] {m}", flush=True)) if progress else (lambda m: None)
     ctx, data, mp, info = context(dataset, out, seed, calibration, cache, device, say, discretisation)
     est = ctx.est
-    result = dg.diagnose(ctx, progress=say)
+    try:
+        result = dg.diagnose(ctx, progress=say)
+    except dg.NotEstimated as e:
+        # said in the result files, not lost in a traceback: a validation run scores it as a miss
+        doc = {"error": str(e), "ranking": [], "selected": [], "where": {}, "dataset": str(dataset), "rig": data.rig,
+               "seed": seed, "wall_s": time.time() - t0}
+        write_json(out / "diagnosis.json", doc)
+        atomic_write(out / "report.md", f"# Diagnosis of {dataset}\n\nNot diagnosed: {e}\n")
+        say(f"not diagnosed: {e}")
+        return doc, ctx
     sw = result["weights"]
     say("where: slices of the held-out gap")
     base = dg.weighted(dg.evaluate(ctx, np.zeros(ctx.lay.size), ctx.nuisance0, "test", jacobian=False), sw)
@@ -223,6 +233,9 @@ def main(argv=None):
     keep_compiled_programs((args.cache or args.out) / "jax_compiled")   # a rerun skips the compilations
     doc, _ = run(args.dataset, args.out, args.seed, args.calibration, args.cache, device=args.device,
                  discretisation=not args.no_discretisation)
+    if "error" in doc:
+        print(f"diagnose: {args.dataset}: {doc['error']}", file=sys.stderr)
+        return 2
     print(json.dumps({"selected": doc["selected"], "ranking": [(f["effect"], f["verdict"]) for f in doc["ranking"]],
                       "gap_base": doc["gap_base"], "gap_final": doc["gap_final"], "wall_s": doc["wall_s"]}))
     return 0

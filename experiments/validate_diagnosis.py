@@ -17,6 +17,8 @@ Step 2 (scoring, the only step that opens truth.json):
   recording when its own contribution to the held-out gap (base model's mean marker error [mm],
   plus for the finger its mean force error [N] over 0.5 N) over the no-effect recording exceeds 3
   sigma of that gap's spread over the no-effect runs (regressor seeds; lab seeds where recorded);
+  a recording the calibrated model estimates too few frames of to be diagnosed (diagnosis.json
+  holds an "error") has an unbounded gap: detectable, and a miss, for nothing was named;
 - the confusion matrix (true effect x first `present` effect, "none" where none; effects that
   name the twin's own model-form differences (`background`) are right anywhere, kept apart);
 - top1_accuracy (among detectable single-effect recordings, the first present effect is the true
@@ -40,7 +42,10 @@ import numpy as np
 
 
 def _gap(doc) -> float:
-    """The held-out gap in absolute units: mean marker error [mm] (+ finger force error / 0.5 N)."""
+    """The held-out gap in absolute units: mean marker error [mm] (+ finger force error / 0.5 N);
+    unbounded where the calibrated model estimated too few frames to be diagnosed."""
+    if "error" in doc:
+        return float("inf")
     return float(doc["marker_err_mm_base"] + doc.get("force_err_n_base", 0.0) / 0.5)
 
 
@@ -54,7 +59,7 @@ def location(doc, none_doc) -> str | None:
     """The dimension of "where" that stands out most against the no-effect recording: the
     largest spread (max - min) of the slices' excess shares, minus the no-effect's."""
     best, out = -np.inf, None
-    for dim in doc["where"]["base"]:
+    for dim in doc["where"].get("base", {}):   # (none where the run was not diagnosed)
         # coverage is where the data reach, not where an effect acts: no effect's expected dimension
         if dim in ("path", "force_share", "coverage") or dim not in none_doc["where"]["base"]:
             continue
@@ -220,7 +225,9 @@ def score(root: Path, runs: dict, out: Path, contexts: dict, cache: Path, discre
                    "candidates_tested": len(doc["ranking"]),
                    "regressor_members": _members(out / n / "calibration.npz"),
                    # not modelled, or no stream shows it here (viscoelasticity without a force)
-                   "untested": true not in ("none", "several") and true not in {f["effect"] for f in doc["ranking"]}}
+                   "untested": (true not in ("none", "several") and "error" not in doc
+                                and true not in {f["effect"] for f in doc["ranking"]}),
+                   "not_diagnosed": doc.get("error")}
             if true == "several":
                 # a pair or the realistic recording: which of its effects were named, and what else
                 row["named_true"] = [e for e in named if e in effects]

@@ -261,6 +261,30 @@ def test_coverage_note_only_when_most_of_the_gap_is_extrapolation():
     assert dg.coverage_note(where(0.3, 0.02)) is None
 
 
+def test_a_base_model_that_estimates_too_few_frames_is_not_diagnosed(monkeypatch):
+    """A held-out split the calibrated model estimates under MIN_ESTIMATED of is refused with a
+    NotEstimated error that names the session and the count (strip, 4x marker offsets: 0 of 597
+    frames converged, and the screen ran on none), not ranked; at the minimum it goes on."""
+    import types
+    lay = types.SimpleNamespace(size=3)
+    ctx = types.SimpleNamespace(lay=lay, nuisance0=np.zeros(2))
+    n_ok = {"val": 10, "test": 3}
+
+    def fake_evaluate(ctx, phi, nu, name, jacobian=True, use_camera_targets=False, **kw):
+        ok = np.arange(10) < n_ok[name]
+        r = np.ones((10, 4))
+        return dg.Evaluation(r, np.zeros((10, 4, 3)) if jacobian else None, np.zeros((10, 4, 2)) if jacobian else None, ok)
+
+    monkeypatch.setattr(dg, "evaluate", fake_evaluate)
+    with pytest.raises(dg.NotEstimated, match=r"3 of 10 frames of session 'test'"):
+        dg._base(ctx, "val", "test")
+    n_ok["test"] = int(np.ceil(dg.MIN_ESTIMATED * 10))
+    assert dg._base(ctx, "val", "test")[-1].ok.sum() == n_ok["test"]
+    n_ok["val"] = 0
+    with pytest.raises(dg.NotEstimated, match="session 'val'"):
+        dg._base(ctx, "val", "test")
+
+
 def test_score_test_sign_flip_null_is_calibrated():
     """On residuals that are pure block noise the screen's p-values are uniform (a 5 % test
     rejects ~5 %), and a real signal in the residual is found."""

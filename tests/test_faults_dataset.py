@@ -132,6 +132,31 @@ def test_a_stream_ending_early_is_refused(dataset):
     refused(dataset, r"test/force\.npz: 't': ends early: t\[149\] = 1\.493 s < duration_s - 1 s = 3 s")
 
 
+def test_camera_frames_past_the_boards_last_sample_are_left_out_and_a_broken_overlap_refused(dataset):
+    """A camera that lags the board by 0.3 s (a slow USB camera: the lab's 4x latency) has frames
+    after the board's last sample: those beyond EDGE_S are dropped with a warning, the others
+    kept at their own instants; one 0.9 s late, a quarter of this short recording, is refused."""
+    from calibration.frames import EDGE_S, aligned_frames
+    from fem_jax import devices as dv
+
+    FIT = {"rms_px": 0.3, "n_views": 12, "plane_rms_px": 0.4}   # what a camera calibration adds to CAMERA
+
+    cam = dataset / "test" / "camera.npz"
+    t_cam = npz(cam)["t"] + 0.3
+    rewrite_npz(cam, t=t_cam)
+    d = ds.load_dataset(dataset)
+    rec = d.recordings["test"]
+    ends = min(rec.streams[k]["t"][-1] for k in ("sensor", "pressure", "force"))
+    with pytest.warns(UserWarning, match=r"test: (\d+) of %d camera frames lie outside" % len(t_cam)):
+        f = aligned_frames(rec, {**d.camera, **FIT}, dv.load(d.device))
+    np.testing.assert_array_equal(f.t, t_cam[t_cam <= ends + EDGE_S])
+    assert 0 < len(t_cam) - len(f.t) < 0.1 * len(t_cam) and len(f.markers) == len(f.resistance) == len(f.t)
+    rewrite_npz(cam, t=npz(cam)["t"] + 0.6)   # 0.9 s late: a quarter of this 4 s recording
+    d = ds.load_dataset(dataset)
+    with pytest.raises(DatasetError, match=r"test/sensor: stream covers \[0\.016, 4\.016\] s but the camera needs \[0\.950, 4\.950\] s \(less than 90% of it in common\)"):
+        aligned_frames(d.recordings["test"], {**d.camera, **FIT}, dv.load(d.device))
+
+
 def test_all_clocks_shifted_by_1000_s_are_refused(dataset):
     for name in ("camera", "force", "pressure", "sensor"):
         f = dataset / "test" / f"{name}.npz"
