@@ -130,10 +130,6 @@ MAX_LOST = 0.05
 # the base model must estimate at least this share of the fit and held-out frames: a diagnosis
 # of what it fails on is no diagnosis (`NotEstimated`)
 MIN_ESTIMATED = 0.5
-
-
-class NotEstimated(RuntimeError):
-    """The calibrated base model estimates too few frames of a split to diagnose it."""
 # where each effect acts (the "where" dimension its residual should stand out in), fixed before
 # any validation run: the location check of experiments.validate_diagnosis
 EXPECTED_DIMENSION = {
@@ -767,9 +763,8 @@ def evaluate(ctx: Context, phi, nuisance, name: str, jacobian: bool = True, use_
     # (a marker offset or the tilt moves none: no tangent) where those are fewer than the
     # target's components, else each component (composed below)
     m_t = tg.shape[1]
-    if jacobian:
-        dtg = np.asarray(dtg)
-        moved = np.flatnonzero(np.any(dtg != 0, axis=(0, 1)))
+    dtg = np.asarray(dtg) if jacobian else None
+    moved = np.flatnonzero(np.any(dtg != 0, axis=(0, 1))) if jacobian else np.zeros(0, int)
     along_columns = jacobian and len(moved) < m_t
     T = (dtg[..., moved] if along_columns else np.broadcast_to(np.eye(m_t), (n, m_t, m_t))) if jacobian else None
     chain_out = lambda est, red, jac: _chain_outputs(est, red, lay, phi, nuisance, s.pad_x[rows], tg, known, dk_all,
@@ -1088,6 +1083,10 @@ def _columns(lay: Layout):
 def path_of(ctx: Context, cand: Candidate) -> str:
     """The path a candidate is tested on (Candidate: mechanical effects where a force is recorded)."""
     return MECHANICS if cand.mechanical and ctx.est.moving_contact and ctx.sessions["val"].force.size else CHAIN
+
+
+class NotEstimated(RuntimeError):
+    """The calibrated base model estimates too few frames of a split to diagnose it."""
 
 
 def _estimated(ev: Evaluation, name: str, path: str) -> Evaluation:
