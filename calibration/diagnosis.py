@@ -21,7 +21,8 @@ knows of such rigs, not from the synthetic lab. Each has a few parameters whose 
   correction subtracts c times the segment graph's Laplacian);
 - measurements: `marker_offsets` (a constant in-plane offset per marker, taken off the camera
   markers, in the regressor's training targets too), `ft_bias_drift` (the force sensor's bias
-  and drift per minute), the force and pressure streams' `time_offset`;
+  and drift per minute), the force and pressure streams' `time_offset` (where a force is recorded,
+  tested on the mechanics path: the force's lag against the camera shows there);
 - mechanics: `gravity` (a mount tilt putting g sin(tilt) into the bending plane),
   `material_stiffening` (the Yeoh-type higher-order term `fem_jax.materials.STIFFENING` at
   C20 / C10 in the reduced chain's energy: exact in E), `viscoelastic` (where a force is
@@ -169,7 +170,7 @@ class Candidate(NamedTuple):
     relevance: tuple
     nonnegative: bool = False
     present_at_rest: bool = False
-    mechanical: bool = False   # acts on the mechanics: tested on the MECHANICS path where a force is recorded
+    mechanical: bool = False   # shows in how shape and force go together: tested on the MECHANICS path where a force is recorded
 
 
 def candidates(streams: tuple, n_markers: int, changed_models: tuple = ()) -> tuple[Candidate, ...]:
@@ -190,7 +191,13 @@ def candidates(streams: tuple, n_markers: int, changed_models: tuple = ()) -> tu
                   tuple(0.01 / r for r in HYSTERESIS_THRESHOLDS), True),
         Candidate("sensor_drift", ("relax_amplitude", "drift_per_min"), ("-", "1/min"), (0.02, 0.005)),
         Candidate("sensor_coupling", ("c",), ("-",), (0.01,), True),
-        Candidate("time_offset", tuple(f"{s}_s" for s in streams), ("s",) * len(streams), (0.01,) * len(streams)),
+        # where a force is recorded, its lag against the camera shows on the mechanics path, and
+        # there only: on the chain path the regressor, trained on the same lagged readings, takes
+        # the sensor's lag in (strip: 4 ms fitted for 64 ms), and a 188 ms force lag passed for
+        # a 0.5 s Prony term (finger_time_offset_x4, session 25). The sensor's own offset is not
+        # seen on that path: it is left out of the reported parameters there (`_seen`).
+        Candidate("time_offset", tuple(f"{s}_s" for s in streams), ("s",) * len(streams), (0.01,) * len(streams),
+                  mechanical="force" in streams),
         Candidate("marker_offsets", tuple(f"m{k}_{a}" for k in range(n_markers) for a in "xz"),
                   ("m",) * 2 * n_markers, (1e-4,) * 2 * n_markers, present_at_rest=True),
         # a mount tilt loads the body at rest too (its weight), a model-form error vanishes with
@@ -1061,10 +1068,19 @@ class Finding:
     path: str = CHAIN
 
 
-def _param_report(cand: Candidate, values, cov) -> dict:
+def _seen(J, mask) -> np.ndarray:
+    """(p,) which of a candidate's parameters move the residual at all on its path (J (n, d, p)
+    over the masked frames): e.g. the sensor's time offset on the mechanics path does not."""
+    return np.abs(J[mask]).reshape(-1, J.shape[-1]).max(axis=0, initial=0.0) > 0
+
+
+def _param_report(cand: Candidate, values, cov, seen=None) -> dict:
+    """{parameter: value, 95 % interval, unit} of the parameters `seen` (all by default); one
+    its path does not see has no estimate, and is left out rather than reported as 0 +- 0."""
     se = np.sqrt(np.maximum(np.diag(cov), 0.0))
+    seen = np.ones(len(cand.params), bool) if seen is None else seen
     return {n: {"value": float(v), "ci95": [float(v - 1.96 * e), float(v + 1.96 * e)], "unit": u}
-            for n, v, e, u in zip(cand.params, values, se, cand.units)}
+            for n, v, e, u, k in zip(cand.params, values, se, cand.units, seen) if k}
 
 
 def _inside_relevance(cand: Candidate, values, cov) -> bool:
@@ -1170,7 +1186,9 @@ def diagnose(ctx: Context, fit_split: str = "val", held_out: str = "test", progr
             screens[c.name] = sc
             verdict = "absent" if _inside_relevance(c, sc.phi_hat, sc.cov) else "not_detectable"
             findings[c.name] = Finding(c.name, verdict, sc.p_value, sc.statistic, None,
-                                       _param_report(c, sc.phi_hat, sc.cov), "screened, not fitted", on[c.name])
+                                       _param_report(c, sc.phi_hat, sc.cov, _seen(P["ev_fit"].J[..., cols[c.name]],
+                                                                                 P["mask_fit"])),
+                                       "screened, not fitted", on[c.name])
         passing = sorted((screens[c.name].p_value, c.name) for c in remaining if screens[c.name].p_value < level)
         say(f"screen: {len(passing)} of {len(remaining)} candidates pass at p < {level:.3g}")
         fits = []
@@ -1197,7 +1215,7 @@ def diagnose(ctx: Context, fit_split: str = "val", held_out: str = "test", progr
             own = np.arange(k - len(cols[name]), k)
             sc_c = score_test(ev_c, own, t_fit, False, P["mask_fit"] & ev_c.ok)
             # the interval of the fitted value: the sandwich at the fit (its u is ~0 there)
-            params = _param_report(c, phi_c[cols[name]], sc_c.cov)
+            params = _param_report(c, phi_c[cols[name]], sc_c.cov, _seen(ev_c.J[..., own], P["mask_fit"] & ev_c.ok))
             lost = int((~ev_o.ok & P["mask_out"]).sum())  # frames the extended model no longer estimates
             se = np.sqrt(np.maximum(np.diag(sc_c.cov), 0.0))
             excludes_null = bool(np.any(np.abs(phi_c[cols[name]]) > 1.96 * se))

@@ -430,9 +430,12 @@ def implicit_frame(rm: ReducedModel, spec: est.InverseSpec, params: Params, targ
     grad = lambda lam, p, t: jax.grad(estimator_objective, argnums=4)(rm, spec, p, t, lam, q_star)
     H = sg(jax.jacfwd(grad)(lam_star, params, target))
     H_ff = jnp.where(free[:, None] & free[None, :], H, jnp.eye(spec.n))
-    g = jnp.where(free, grad(lam_star, params, target), 0.0)
-    lam = lam_star - jnp.linalg.solve(H_ff, g)
-    lam = jnp.where(known, est.pinned_bounds(spec, known_values)[0], lam)
+    # the correction is taken with the known actuators at their (differentiable) values: the
+    # free ones then follow a known one's change, -H_FF^-1 H_Fk dk (taken at lam_star, they
+    # stayed put: a pressure's time offset had the wrong sign in the diagnosis, session 25)
+    lam_in = jnp.where(known, est.pinned_bounds(spec, known_values)[0], lam_star)
+    g = jnp.where(free, grad(lam_in, params, target), 0.0)
+    lam = lam_in - jnp.linalg.solve(H_ff, g)
     q = implicit_equilibrium(rm, est.with_actuation(rm.full, spec, params, lam), q_star)
     markers = embedded_positions(rm.full, "markers", effector_displacements(rm, q, "markers"))
     return jnp.where(ok, lam, jnp.nan), jnp.where(ok, markers, jnp.nan)

@@ -401,6 +401,9 @@ def test_finger_candidates_cover_its_streams():
     streams = set().union(*(rec.streams for rec in finger.recordings.values()))
     cands = {c.name: c for c in dg.candidates(tuple(streams), 11)}
     assert cands["time_offset"].params == ("sensor_s", "pressure_s", "force_s")
+    # its force clock shows against the camera's shape: the mechanics path, where a force is recorded
+    assert cands["time_offset"].mechanical
+    assert not next(c for c in dg.candidates(("sensor", "camera"), 11) if c.name == "time_offset").mechanical
     assert "ft_bias_drift" in cands and "ft_bias_drift" not in {c.name for c in dg.candidates(("sensor", "camera"), 11)}
     assert not set(cands) & set(dg.UNTESTED)
     strip = {c.name for c in dg.candidates(("sensor", "camera"), 11)}

@@ -14,6 +14,7 @@ from calibration import diagnosis as dg
 from calibration import identify as idf
 from calibration import regressors as rg
 from calibration.frames import Frames, nominal_shape_vector
+from conftest import tight_chain
 from fem_jax.model import effector_positions, full_displacement, make_params
 from fem_jax.solver import equilibrium
 
@@ -115,3 +116,35 @@ def test_mechanical_score_gradient_matches_central_differences(finger_ctx, camer
     assert np.all(np.abs(u[moving]) > 0)
     if camera:
         assert u[sl["sensor_coupling"].start] == 0.0
+
+
+def test_time_offset_on_the_mechanics_path_sees_the_force_and_pressure_clocks_only(finger_ctx):
+    """Where a force is recorded the time offset is screened on the mechanics path (the camera's
+    shape as the target): there the force's and the pressure's offsets move the residual, with
+    the loss' gradient in them (central differences), and the sensor's does not, so its
+    parameter is left out of what a finding reports."""
+    est, red, reg, mp, data, _ = finger_ctx
+    to = next(c for c in dg.candidates(("sensor", "pressure", "force"), data.frames["train"].markers.shape[1])
+              if c.name == "time_offset")
+    # converged far below the differences' step: the pressure reaches the loss through the solves
+    ctx = dg.make_context(est, tight_chain(red), reg, mp, data, cands=[to])
+    assert dg.path_of(ctx, to) == dg.MECHANICS
+    phi = np.array([0.0, 0.004, 0.01])   # off the streams' sample times: the interpolation is smooth there
+    ev = dg.evaluate(ctx, phi, ctx.nuisance0, "val", use_camera_targets=True)
+    ok = ev.ok
+    seen = dg._seen(ev.J, ok)
+    assert seen.tolist() == [False, True, True]
+    assert list(dg._param_report(to, phi, np.eye(3) * 1e-6, seen)) == ["pressure_s", "force_s"]
+    # the pressure's offset reaches the loss through the solves' known actuation (the free forces
+    # follow it: fem_jax.batch.implicit_frame), the force's directly; on both paths
+    for camera in (True, False):
+        ev = dg.evaluate(ctx, phi, ctx.nuisance0, "val", use_camera_targets=camera)
+        m = ok & ev.ok
+        u = np.einsum("ndp,nd->p", ev.J[m], ev.r[m])
+        loss = lambda p: 0.5 * np.sum(dg.evaluate(ctx, p, ctx.nuisance0, "val", jacobian=False,  # noqa: E731
+                                                  use_camera_targets=camera).r[m] ** 2)
+        for k in (1, 2):
+            e = np.zeros(3)
+            e[k] = 1e-6
+            fd = (loss(phi + e) - loss(phi - e)) / 2
+            assert abs(u[k] * e[k] - fd) <= 1e-5 * abs(fd), (camera, k, u[k] * e[k], fd)
