@@ -130,15 +130,15 @@ def test_time_offset_on_the_mechanics_path_sees_the_force_and_pressure_clocks_on
     ctx = dg.make_context(est, tight_chain(red), reg, mp, data, cands=[to])
     assert dg.path_of(ctx, to) == dg.MECHANICS
     phi = np.array([0.0, 0.004, 0.01])   # off the streams' sample times: the interpolation is smooth there
-    ev = dg.evaluate(ctx, phi, ctx.nuisance0, "val", use_camera_targets=True)
-    ok = ev.ok
-    seen = dg._seen(ev.J, ok)
-    assert seen.tolist() == [False, True, True]
-    assert list(dg._param_report(to, phi, np.eye(3) * 1e-6, seen)) == ["pressure_s", "force_s"]
     # the pressure's offset reaches the loss through the solves' known actuation (the free forces
     # follow it: fem_jax.batch.implicit_frame), the force's directly; on both paths
     for camera in (True, False):
         ev = dg.evaluate(ctx, phi, ctx.nuisance0, "val", use_camera_targets=camera)
+        if camera:
+            ok = ev.ok
+            seen = dg._seen(ev.J, ok)
+            assert seen.tolist() == [False, True, True]
+            assert list(dg._param_report(to, phi, np.eye(3) * 1e-6, seen)) == ["pressure_s", "force_s"]
         m = ok & ev.ok
         u = np.einsum("ndp,nd->p", ev.J[m], ev.r[m])
         loss = lambda p: 0.5 * np.sum(dg.evaluate(ctx, p, ctx.nuisance0, "val", jacobian=False,  # noqa: E731
