@@ -69,7 +69,8 @@ fit split, with the already named effects and the nuisance) and scored on the he
 MIN_REDUCTION, and a fitted value whose 95 % interval (block sandwich) excludes zero in at least
 one parameter (added after the first blind validation run named sensor relaxation on the
 viscoelastic strip with both its intervals across zero: CHANGELOG), and isolation from every
-rival on its path: its one-step gain on the fit split, block by block, must beat each other
+rival on its path: its gain on the fit split, block by block (what its fit explains; a rival
+not fitted in that round has its one-step gain at the null), must beat each other
 candidate's by a block sign-flip test at ALPHA (`isolation_p`; a candidate that passes all but
 this is `not_detectable`: the data hold the effect but not which one it is -- fault isolation
 names an effect it cannot tell from another as such, not by a guess); of the passing candidates,
@@ -948,6 +949,15 @@ def block_gains(ev: Evaluation, cols, t, nonnegative: bool, mask, extra_nuisance
     return _per_block(np.sum(r ** 2 - after ** 2, axis=1), t)
 
 
+def fitted_gains(ev: Evaluation, ev_fitted: Evaluation, mask, t) -> np.ndarray:
+    """(B,) per BLOCK_S block of the frame times t, the decrease of sum |r|^2 from the current
+    model ev to a fitted one, over the frames of mask both estimate: what the fit explains,
+    block by block (`block_gains` is its linearisation at ev, the same for a residual linear in
+    the parameters)."""
+    m = mask & ev.ok & ev_fitted.ok
+    return _per_block(np.where(m, np.sum(np.where(m[:, None], ev.r ** 2 - ev_fitted.r ** 2, 0.0), axis=1), 0.0), t)
+
+
 def isolation_p(gains, rival_gains, seed: int = 0) -> float:
     """p-value of "the candidate explains no more of the fit split than the rival": the summed
     block differences of their `block_gains` (B,) against random sign flips of whole blocks. Two
@@ -1201,6 +1211,10 @@ def diagnose(ctx: Context, fit_split: str = "val", held_out: str = "test", progr
             m = P["mask_fit"] & ev_c.ok
             gain = 1.0 - np.mean(ev_c.r[m] ** 2) / np.mean(P["ev_fit"].r[m] ** 2)
             fits.append((gain, pv, name, phi_c, nu_c, ev_c))
+            # its isolation compares what the fit explains: the one-step gain at the null understates
+            # a shift large enough to be nonlinear (a 200 ms lag of the finger's force), and a rival
+            # linear in its parameter then looked as good as the cause (CHANGELOG, session 26)
+            gains[name] = fitted_gains(P["ev_fit"], ev_c, P["mask_fit"], t_fit)
         # strongest first by the fit split's loss reduction: with 10 blocks the screen's p-values
         # saturate (1/1024-2/1024) and do not rank; the held-out split still decides each verdict
         added = False

@@ -28,6 +28,26 @@ from fem_jax import devices as dv  # noqa: E402
 from fem_jax import parametric as pm  # noqa: E402
 
 
+# The files that take longest, longest first (CI of 2026-12-25: test_diagnosis ~1,100 s of test
+# time, test_diagnosis_finger ~420 s, the rest ~130-330 s each). pytest-xdist's loadfile hands
+# each worker the next file when it runs low; by default it takes them by number of tests, which
+# left a 400 s file to start late on one worker while the other idled. Longest first keeps both
+# cores busy to the end. A file not listed runs after these, in collection order.
+LONGEST_FIRST = ("test_diagnosis.py", "test_diagnosis_finger.py", "test_identify.py", "test_batch.py", "test_lab.py",
+                 "test_faults_inverse.py", "test_faults_identify.py", "test_reduced_box.py", "test_inverse.py",
+                 "test_chain_reduced.py")
+
+
+def pytest_configure(config):
+    if hasattr(config.option, "loadscopereorder"):   # pytest-xdist: keep the order set below
+        config.option.loadscopereorder = False
+
+
+def pytest_collection_modifyitems(config, items):
+    rank = {name: k for k, name in enumerate(LONGEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))   # stable: a file's own order is kept
+
+
 @pytest.fixture(scope="session")
 def strip():
     return dv.device_model(dv.load("strip"), max_cell=(0.010, 0.005, 0.002), min_cell=None)  # coarse, uniform: test cost

@@ -352,6 +352,42 @@ def test_isolation_tells_an_effect_from_an_unrelated_rival_but_not_from_its_look
     assert told_from_look_alike <= 45   # 28
 
 
+def test_a_fits_gains_are_its_one_step_gains_when_linear_and_more_when_not():
+    """The isolation check compares fitted candidates by what their fits explain, block by
+    block: for a residual linear in the parameter (and the nuisance) that is the one Gauss-Newton
+    step's gain exactly; for one whose effect is a shift (r = noise - sin(w (t + delta)) + sin(w t),
+    a lag of 0.25 of a period) the linearised step at zero explains less than the fitted lag does."""
+    rng = np.random.default_rng(5)
+    n, d = 600, 2
+    t, mask = np.arange(n) / 30.0, np.ones(n, bool)
+    a, N = rng.normal(size=(n, d, 1)), rng.normal(size=(n, d, 2))
+    r0 = rng.normal(size=(n, d)) - 0.3 * a[..., 0] + 0.5 * N[..., 0]
+    ev = dg.Evaluation(r0, a, N, mask)
+    # the fit over the parameter and the nuisance together; the gain is its part beyond the nuisance's own
+    A = np.concatenate([a, N], -1).reshape(-1, 3)
+    both = np.linalg.lstsq(A, -r0.reshape(-1), rcond=None)[0]
+    nu_only = np.linalg.lstsq(N.reshape(-1, 2), -r0.reshape(-1), rcond=None)[0]
+    at_nuisance = dg.Evaluation(r0 + N @ nu_only, a, N, mask)
+    fitted = dg.Evaluation(r0 + np.einsum("ndp,p->nd", np.concatenate([a, N], -1), both), a, N, mask)
+    np.testing.assert_allclose(dg.fitted_gains(at_nuisance, fitted, mask, t).sum(),
+                               dg.block_gains(ev, [0], t, False, mask).sum(), rtol=1e-9)
+    # a frame either model fails to estimate counts in no block
+    lost = mask.copy()
+    lost[:60] = False   # the first 2 s block
+    g_lost = dg.fitted_gains(at_nuisance, dg.Evaluation(fitted.r, a, N, lost), mask, t)
+    np.testing.assert_allclose(g_lost[0], 0.0, atol=1e-12)
+    np.testing.assert_allclose(g_lost[1:], dg.fitted_gains(at_nuisance, fitted, mask, t)[1:], rtol=1e-12)
+    # a lag: nonlinear in delta
+    w, delta = 2 * np.pi / 4.0, 1.0
+    noise = 0.05 * rng.normal(size=(n, 1))
+    shift = lambda dl: np.sin(w * (t + dl))[:, None]
+    r_lag = noise - shift(delta) + shift(0.0)
+    ev_lag = dg.Evaluation(r_lag, (w * np.cos(w * t))[:, None, None], np.zeros((n, 1, 0)), mask)
+    fitted_lag = dg.Evaluation(r_lag + shift(delta) - shift(0.0), ev_lag.J, ev_lag.N, mask)
+    one_step, fit = dg.block_gains(ev_lag, [0], t, False, mask).sum(), dg.fitted_gains(ev_lag, fitted_lag, mask, t).sum()
+    assert fit > 1.5 * one_step > 0
+
+
 def test_hysteresis_correction_undoes_a_prandtl_ishlinskii_reading():
     """A reading made by a Prandtl-Ishlinskii operator on the strain (plays at the candidate's
     thresholds, weights summing to 0.3) along loops of several amplitudes and periods of 4-6 s:
