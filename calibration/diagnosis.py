@@ -69,8 +69,9 @@ fit split, with the already named effects and the nuisance) and scored on the he
 MIN_REDUCTION, and a fitted value whose 95 % interval (block sandwich) excludes zero in at least
 one parameter (added after the first blind validation run named sensor relaxation on the
 viscoelastic strip with both its intervals across zero: CHANGELOG), and isolation from every
-rival on its path: its gain on the fit split, block by block (what its fit explains; a rival
-not fitted in that round has its one-step gain at the null), must beat each other
+rival on its path: its gain on the fit split, block by block (what its fit explains beyond the
+refit of the current model and the nuisance alone; a rival not fitted in that round has its
+one-step gain at the null, the nuisance projected out), must beat each other
 candidate's by a block sign-flip test at ALPHA (`isolation_p`; a candidate that passes all but
 this is `not_detectable`: the data hold the effect but not which one it is -- fault isolation
 names an effect it cannot tell from another as such, not by a guess); of the passing candidates,
@@ -1201,6 +1202,19 @@ def diagnose(ctx: Context, fit_split: str = "val", held_out: str = "test", progr
                                        "screened, not fitted", on[c.name])
         passing = sorted((screens[c.name].p_value, c.name) for c in remaining if screens[c.name].p_value < level)
         say(f"screen: {len(passing)} of {len(remaining)} candidates pass at p < {level:.3g}")
+        # what a candidate's fit explains is counted beyond the refit of the current model alone (the
+        # named effects and the nuisance, on the fit split): with log E and log s free, that refit
+        # alone gave 87 % of the 1x force bias' fitted gain, which a rival's one-step gain (the
+        # nuisance projected out) lacks, and isolated it wrongly (CHANGELOG, session 26)
+        refit = {}
+        for path in {on[name] for _, name in passing}:
+            P = st[path]
+            if fit_nuisance:
+                sel = np.concatenate([cols[n] for n in selected]).astype(int) if selected else np.zeros(0, int)
+                refit[path] = fit(P["ev_of"], phi, nu, sel, np.intersect1d(sel, nonneg), fit_split, P["mask_fit"],
+                                  True)[2]
+            else:   # nothing to refit: the base, or the last round's fit on the fit split
+                refit[path] = P["ev_fit"]
         fits = []
         for pv, name in passing:
             P = st[on[name]]
@@ -1214,7 +1228,7 @@ def diagnose(ctx: Context, fit_split: str = "val", held_out: str = "test", progr
             # its isolation compares what the fit explains: the one-step gain at the null understates
             # a shift large enough to be nonlinear (a 200 ms lag of the finger's force), and a rival
             # linear in its parameter then looked as good as the cause (CHANGELOG, session 26)
-            gains[name] = fitted_gains(P["ev_fit"], ev_c, P["mask_fit"], t_fit)
+            gains[name] = fitted_gains(refit[on[name]], ev_c, P["mask_fit"], t_fit)
         # strongest first by the fit split's loss reduction: with 10 blocks the screen's p-values
         # saturate (1/1024-2/1024) and do not rank; the held-out split still decides each verdict
         added = False

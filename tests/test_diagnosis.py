@@ -354,8 +354,8 @@ def test_isolation_tells_an_effect_from_an_unrelated_rival_but_not_from_its_look
 
 def test_a_fits_gains_are_its_one_step_gains_when_linear_and_more_when_not():
     """The isolation check compares fitted candidates by what their fits explain, block by
-    block: for a residual linear in the parameter (and the nuisance) that is the one Gauss-Newton
-    step's gain exactly; for one whose effect is a shift (r = noise - sin(w (t + delta)) + sin(w t),
+    block: for a residual linear in the parameter (and the nuisance), counted from the nuisance's
+    own refit, that is the one Gauss-Newton step's gain exactly (nuisance projected out); for one whose effect is a shift (r = noise - sin(w (t + delta)) + sin(w t),
     a lag of 0.25 of a period) the linearised step at zero explains less than the fitted lag does."""
     rng = np.random.default_rng(5)
     n, d = 600, 2
@@ -369,8 +369,10 @@ def test_a_fits_gains_are_its_one_step_gains_when_linear_and_more_when_not():
     nu_only = np.linalg.lstsq(N.reshape(-1, 2), -r0.reshape(-1), rcond=None)[0]
     at_nuisance = dg.Evaluation(r0 + N @ nu_only, a, N, mask)
     fitted = dg.Evaluation(r0 + np.einsum("ndp,p->nd", np.concatenate([a, N], -1), both), a, N, mask)
-    np.testing.assert_allclose(dg.fitted_gains(at_nuisance, fitted, mask, t).sum(),
-                               dg.block_gains(ev, [0], t, False, mask).sum(), rtol=1e-9)
+    one_step = dg.block_gains(ev, [0], t, False, mask).sum()
+    np.testing.assert_allclose(dg.fitted_gains(at_nuisance, fitted, mask, t).sum(), one_step, rtol=1e-9)
+    # counted from the model before the nuisance's refit, the nuisance's own gain would be credited to A
+    assert dg.fitted_gains(ev, fitted, mask, t).sum() > 2 * one_step
     # a frame either model fails to estimate counts in no block
     lost = mask.copy()
     lost[:60] = False   # the first 2 s block
