@@ -956,7 +956,7 @@ def fitted_gains(ev: Evaluation, ev_fitted: Evaluation, mask, t) -> np.ndarray:
     block by block (`block_gains` is its linearisation at ev, the same for a residual linear in
     the parameters)."""
     m = mask & ev.ok & ev_fitted.ok
-    return _per_block(np.where(m, np.sum(np.where(m[:, None], ev.r ** 2 - ev_fitted.r ** 2, 0.0), axis=1), 0.0), t)
+    return _per_block(np.sum(np.where(m[:, None], ev.r ** 2 - ev_fitted.r ** 2, 0.0), axis=1), t)
 
 
 def isolation_p(gains, rival_gains, seed: int = 0) -> float:

@@ -355,8 +355,9 @@ def test_isolation_tells_an_effect_from_an_unrelated_rival_but_not_from_its_look
 def test_a_fits_gains_are_its_one_step_gains_when_linear_and_more_when_not():
     """The isolation check compares fitted candidates by what their fits explain, block by
     block: for a residual linear in the parameter (and the nuisance), counted from the nuisance's
-    own refit, that is the one Gauss-Newton step's gain exactly (nuisance projected out); for one whose effect is a shift (r = noise - sin(w (t + delta)) + sin(w t),
-    a lag of 0.25 of a period) the linearised step at zero explains less than the fitted lag does."""
+    own refit, that is the one Gauss-Newton step's gain exactly (nuisance projected out); for one
+    whose effect is a shift (r = noise - sin(w (t + delta)) + sin(w t), a lag of 0.25 of a
+    period) the linearised step at zero explains less than the fitted lag does."""
     rng = np.random.default_rng(5)
     n, d = 600, 2
     t, mask = np.arange(n) / 30.0, np.ones(n, bool)
