@@ -206,6 +206,22 @@ class ReducedChain:
     train_s: float
 
 
+def chain_problems(est: Estimator, mp: ModelParams):
+    """What `reduced_chain` trains: (params, spec, options, {contact point x [m] or None: (full
+    model with its pad there, file name stem)}), each problem's fingerprint taken from these
+    (`fem_jax.reduced.fingerprint`)."""
+    params = canonical_params(fem_params(est, mp))
+    name = f"chain_{est.device.id}"
+    spec = replace(est.spec, qp="jax")
+    opts = dv.reduced_training(est.device) | dict(n_predictors=REDUCED_PREDICTORS)
+    if est.moving_contact:
+        opts |= dict(n_samples=REDUCED_SAMPLES_PER_POINT)
+        points = {x: (est.model_for(x), f"{name}_{pad}") for x, pad in zip(est.pad_x, est.device.contact_pads)}
+    else:
+        points = {None: (est.model, name)}
+    return params, spec, opts, points
+
+
 def reduced_chain(est: Estimator, mp: ModelParams, progress: bool = False, cache=None) -> ReducedChain:
     """Train the device's reduced chain at the material mp (it serves other E and scale too: the
     body's energy is linear in E, the scale multiplies stiffness and pressure, and the batched
@@ -217,22 +233,14 @@ def reduced_chain(est: Estimator, mp: ModelParams, progress: bool = False, cache
     uniform in their ranges). One basis for all four points would need 15 modes at 1e-3 and
     miss the force budget (1.8 % of 5 N on the bellows finger), or many more modes at 1e-4.
     cache: a directory where each problem is kept under the fingerprint of what it was trained
-    from (`fem_jax.reduced.cached_reduced`; None: train afresh). Several problems are padded to
+    from (`fem_jax.reduced.cached_reduced`, which looks in the shipped models of meshes/reduced/
+    first; None: nothing saved). Several problems are padded to
     one shape (`fem_jax.reduced.common_shape`, exact)."""
     import time
     from fem_jax import reduced as rd
 
     t = time.perf_counter()
-    params = canonical_params(fem_params(est, mp))
-    name = f"chain_{est.device.id}"
-    train = dv.reduced_training(est.device)
-    spec = replace(est.spec, qp="jax")
-    opts = train | dict(n_predictors=REDUCED_PREDICTORS)
-    if est.moving_contact:
-        opts |= dict(n_samples=REDUCED_SAMPLES_PER_POINT)
-        points = {x: (est.model_for(x), f"{name}_{pad}") for x, pad in zip(est.pad_x, est.device.contact_pads)}
-    else:
-        points = {None: (est.model, name)}
+    params, spec, opts, points = chain_problems(est, mp)
     rms = [rd.cached_reduced(cache, key, model, spec, params, opts,
                              lambda: rd.build_reduced(model, spec, params, **opts, progress=progress))
            for model, key in points.values()]

@@ -609,17 +609,30 @@ def load_reduced(path, model: Model, fp: str) -> ReducedModel | None:
                         static=ReducedStatic(**meta["static"]), **arrays)
 
 
+# reduced models shipped with the repository (meshes/reduced/, written by `python -m
+# experiments.ship_reduced`): read under the same fingerprint rule as a cache, never written
+# by a run; a stale one (its device, law or training changed since) is simply not found
+SHIPPED_REDUCED_DIR = Path(__file__).resolve().parent.parent / "meshes" / "reduced"
+
+
+def reduced_file(name: str, fp: str) -> str:
+    """The file name a reduced model trained under fingerprint fp is kept as."""
+    return f"{name}_{fp[:16]}.npz"
+
+
 def cached_reduced(directory, name: str, model: Model, spec: est.InverseSpec, params: Params, options: dict,
-                   train) -> ReducedModel:
-    """The reduced model `train()` would build from (model, spec, params, options), read from
-    directory/<name>_<fingerprint[:16]>.npz when one was saved there under the same fingerprint,
-    else trained and saved there (directory None: always trained, nothing saved)."""
-    if directory is None:
-        return train()
+                   train, shipped=SHIPPED_REDUCED_DIR) -> ReducedModel:
+    """The reduced model `train()` would build from (model, spec, params, options): read from
+    shipped/<name>_<fingerprint[:16]>.npz or directory/<same name> when one was saved there
+    under the same fingerprint, else trained and saved in directory (directory None: nothing
+    saved; shipped None: the shipped models are not looked at)."""
     fp = fingerprint(model, spec, params, options)
-    path = Path(directory) / f"{name}_{fp[:16]}.npz"
-    rm = load_reduced(path, model, fp)
-    if rm is None:
-        rm = train()
-        save_reduced(path, rm, fp)
+    file = reduced_file(name, fp)
+    for d in (shipped, directory):
+        rm = None if d is None else load_reduced(Path(d) / file, model, fp)
+        if rm is not None:
+            return rm
+    rm = train()
+    if directory is not None:
+        save_reduced(Path(directory) / file, rm, fp)
     return rm

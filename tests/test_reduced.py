@@ -2,6 +2,7 @@
 against central differences, ECSW's fit, equilibria and estimates at actuation it was not
 trained on against the full model."""
 import dataclasses
+import json
 
 import jax
 import jax.numpy as jnp
@@ -139,6 +140,32 @@ def test_a_saved_reduced_model_loads_only_under_its_own_fingerprint(finger_rom, 
     first = rd.cached_reduced(tmp_path / "cache", "t", model, spec, p, opts, train)
     again = rd.cached_reduced(tmp_path / "cache", "t", model, spec, p, opts, train)
     assert len(calls) == 1 and first is rm and np.array_equal(np.asarray(again.V), np.asarray(rm.V))
+    # a shipped model under the same fingerprint is read and nothing is written beside it; one
+    # whose file name is current but whose content was trained from something else is not used
+    shipped, cache = tmp_path / "shipped", tmp_path / "cache2"
+    rd.save_reduced(shipped / rd.reduced_file("s", fp), rm, fp)
+    got = rd.cached_reduced(cache, "s", model, spec, p, opts, train, shipped=shipped)
+    assert len(calls) == 1 and not cache.exists() and np.array_equal(np.asarray(got.V), np.asarray(rm.V))
+    rd.save_reduced(shipped / rd.reduced_file("s", fp), rm, stale[0])
+    rd.cached_reduced(cache, "s", model, spec, p, opts, train, shipped=shipped)
+    assert len(calls) == 2 and (cache / rd.reduced_file("s", fp)).exists()
+
+
+def test_the_shipped_reduced_chains_are_current():
+    """meshes/reduced/ holds, for each device shipped there, its chain's every problem under the
+    fingerprint of today's mesh, law, problem and training (so the main job reads it instead of
+    training for minutes); a stale file would be retrained by every run -- rerun
+    `python -m experiments.ship_reduced` after changing any of those."""
+    from experiments import ship_reduced as sr
+
+    for device in sr.SHIPPED:
+        files = sr.shipped_files(device)
+        assert len(files) >= 1
+        for name, fp in files.items():
+            path = rd.SHIPPED_REDUCED_DIR / name
+            assert path.exists(), f"{path} missing: rerun python -m experiments.ship_reduced"
+            with np.load(path, allow_pickle=False) as z:
+                assert json.loads(z["meta"].tobytes().decode())["fingerprint"] == fp
 
 
 def test_common_shape_is_exact_and_compiles_once(finger_rom):
