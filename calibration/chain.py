@@ -269,12 +269,16 @@ def chain_engine(est: Estimator, choice: str = "auto") -> str:
 def contact_groups(est: Estimator, red: ReducedChain, pad_x, n: int) -> list:
     """The frames of each reduced problem: [(its contact point x [m] or None, frame indices)],
     non-empty groups only, covering all n frames (pad_x (n,) [m]: each frame's contact point;
-    ignored unless the contact moves). ValueError naming the first frame at a point the chain
-    has no problem for."""
+    ignored unless the contact moves; NaN: no contact in that frame's session, as in a pressure
+    sweep). ValueError naming the first frame at a point the chain has no problem for."""
     if not est.moving_contact:
         return [(None, np.arange(n))]
     pad_x = np.asarray(pad_x, float)
-    groups = [(x, np.flatnonzero(np.abs(pad_x - x) <= 1e-4)) for x in red.problems]
+    # a frame without contact goes to the first point's problem: every point's basis holds the
+    # pressure's shapes (as `forward_markers` uses), and its pad force is estimated (near zero)
+    free = next(iter(red.problems))
+    groups = [(x, np.flatnonzero((np.abs(pad_x - x) <= 1e-4) | (np.isnan(pad_x) & (x == free))))
+              for x in red.problems]
     missing = np.setdiff1d(np.arange(n), np.concatenate([g for _, g in groups]))
     if len(missing):
         raise ValueError(f"{est.rig}: no reduced problem for the contact point of {len(missing)} frame(s), first "

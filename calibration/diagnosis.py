@@ -257,7 +257,8 @@ class Session(NamedTuple):
     """One session's arrays for the diagnosis (JAX, float64): t (n,) camera times [s]; rows (n_v,)
     the frames with a regressor input; sensor_t (n_s,), sensor_R (n_s, n_seg) the sensor stream on
     its own clock [s, ohm]; markers (n, K, 2) [m]; pressure_t, pressure (finger) and force_t,
-    force: their streams (empty where not recorded); pad_x (n,) contact point [m] (finger)."""
+    force: their streams (empty where not recorded); pad_x (n,) contact point [m] (finger; NaN
+    in a session without contact)."""
 
     t: jax.Array
     rows: np.ndarray
@@ -284,7 +285,9 @@ def session(data: idf.RigData, name: str, stride: int = 1) -> Session:
     st = rec.streams
     a = lambda v: jnp.asarray(np.asarray(v, float))
     empty = jnp.zeros(0)
-    pad_x = np.array(f.pads)[f.pad] if f.pads else np.zeros(len(f.t))
+    # a session without an arm (pad -1: the sweeps, the hand pushes' training session) has no
+    # contact point: NaN (`calibration.chain.contact_groups`); the strip's pads are not used
+    pad_x = np.where(f.pad >= 0, np.array(f.pads + (np.nan,))[f.pad], np.nan)
     return Session(a(f.t), np.asarray(data.valid[name])[::stride], a(st["sensor"]["t"]), a(rec.resistance_ohm), a(f.markers),
                    a(st["pressure"]["t"]) if "pressure" in st else empty,
                    a(st["pressure"]["pressure_pa"]) if "pressure" in st else empty,
@@ -428,7 +431,8 @@ def clamp_rotation(ctx, lay: Layout, phi, s: Session) -> jax.Array:
     if not c.size:
         return jnp.zeros_like(s.t)
     push_z = float(np.mean(np.asarray(ctx.est.model.pad_dirs)[:, 2]))
-    return c[0] * measured_force(lay, phi, s) * jnp.asarray(s.pad_x) * push_z
+    arm = jnp.nan_to_num(jnp.asarray(s.pad_x))  # no contact (NaN): no moment
+    return c[0] * measured_force(lay, phi, s) * arm * push_z
 
 
 def rotate_about_base(device, pts, theta) -> jax.Array:

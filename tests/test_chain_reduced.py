@@ -42,6 +42,14 @@ def test_reduced_chain_matches_the_full_chain(small_finger, small_finger_dev, tm
     assert np.abs(F_full - forces).max() < 1e-3  # and the full chain recovers the truth
     with pytest.raises(ValueError, match="no reduced problem for the contact point of 1 frame"):
         ch.estimate_frames_reduced(est, red, mp, np.array(targets[:1]), pressures[:1], np.array([0.03]))
+    # a frame without contact (NaN: a pressure sweep) is estimated on the first point's problem:
+    # the same estimate as at that point, its pad force ~0 for the pressure-only frames
+    F_nan, m_nan, st_nan = ch.estimate_frames_reduced(est, red, mp, np.array(targets), pressures, np.full(4, np.nan))
+    assert np.array_equal(st_nan, st_red) and np.allclose(F_nan, F_red) and np.allclose(m_nan, m_red)
+    assert abs(F_nan[1]) < 0.02 * 5.0
+    two = ch.ReducedChain({0.02: None, 0.04: None}, 0.0)
+    groups = ch.contact_groups(est, two, np.array([0.04, np.nan, 0.02, np.nan]), 4)
+    assert [(x, g.tolist()) for x, g in groups] == [(0.02, [1, 2, 3]), (0.04, [0])]
     # the forward model at a pressure (the E fit's): the full one's markers, and d/d log E by
     # the implicit derivative equal to central differences of the reduced forward model
     for p in (8e3, 18e3):
