@@ -18,28 +18,29 @@ import argparse
 SHIPPED = ("finger_bellows",)  # the devices whose chain_engine is "reduced" on their default mesh
 
 
-def shipped_files(device: str) -> dict:
-    """{file name in meshes/reduced/: fingerprint} of the device's current chain problems."""
+def shipped_files(device: str, est=None) -> dict:
+    """{file name in meshes/reduced/: fingerprint} of the device's current chain problems (est:
+    its calibration.chain.Estimator, if already built)."""
     from calibration import chain as ch
     from fem_jax import reduced as rd
 
-    est = ch.make_estimator(device)
+    est = est or ch.make_estimator(device)
     params, spec, opts, points = ch.chain_problems(est, ch.model_params(est.device.material.E))
     fps = [rd.fingerprint(model, spec, params, opts) for model, _ in points.values()]
     return {rd.reduced_file(stem, fp): fp for (_, stem), fp in zip(points.values(), fps)}
 
 
-def ship(device: str) -> list:
+def ship(device: str, est=None) -> list:
     """Train the device's chain into meshes/reduced/ (what is there already under the current
     fingerprint is kept) and remove its stale files there; the names of the files kept."""
     from calibration import chain as ch
     from fem_jax import reduced as rd
 
-    est = ch.make_estimator(device)
+    est = est or ch.make_estimator(device)
     d = rd.SHIPPED_REDUCED_DIR
     d.mkdir(parents=True, exist_ok=True)
     ch.reduced_chain(est, ch.model_params(est.device.material.E), progress=True, cache=d)
-    keep = shipped_files(device)
+    keep = shipped_files(device, est)
     stems = {name.rsplit("_", 1)[0] for name in keep}
     for f in d.glob("*.npz"):
         if f.stem.rsplit("_", 1)[0] in stems and f.name not in keep:

@@ -151,21 +151,37 @@ def test_a_saved_reduced_model_loads_only_under_its_own_fingerprint(finger_rom, 
     assert len(calls) == 2 and (cache / rd.reduced_file("s", fp)).exists()
 
 
-def test_the_shipped_reduced_chains_are_current():
+def test_the_shipped_reduced_chains_are_current(tmp_path, monkeypatch):
     """meshes/reduced/ holds, for each device shipped there, its chain's every problem under the
     fingerprint of today's mesh, law, problem and training (so the main job reads it instead of
     training for minutes); a stale file would be retrained by every run -- rerun
-    `python -m experiments.ship_reduced` after changing any of those."""
+    `python -m experiments.ship_reduced` after changing any of those. Shipping again keeps them
+    and removes only the device's stale files."""
+    from calibration import chain as ch
     from experiments import ship_reduced as sr
 
     for device in sr.SHIPPED:
-        files = sr.shipped_files(device)
+        est = ch.make_estimator(device)
+        files = sr.shipped_files(device, est)
         assert len(files) >= 1
         for name, fp in files.items():
             path = rd.SHIPPED_REDUCED_DIR / name
             assert path.exists(), f"{path} missing: rerun python -m experiments.ship_reduced"
             with np.load(path, allow_pickle=False) as z:
                 assert json.loads(z["meta"].tobytes().decode())["fingerprint"] == fp
+    # shipping again into a folder holding them, a stale one of the same problem and another
+    # device's file: nothing retrained, the stale one removed, the other device's kept
+    folder = tmp_path / "reduced"
+    folder.mkdir()
+    for name in files:
+        (folder / name).symlink_to(rd.SHIPPED_REDUCED_DIR / name)
+    stale = folder / rd.reduced_file(next(iter(files)).rsplit("_", 1)[0], "0" * 64)
+    other = folder / rd.reduced_file("chain_other_device_x20mm", "1" * 64)
+    stale.write_bytes(b"stale")
+    other.write_bytes(b"other")
+    monkeypatch.setattr(rd, "SHIPPED_REDUCED_DIR", folder)
+    assert sr.ship(device, est) == sorted(files)
+    assert not stale.exists() and other.exists() and all((folder / n).exists() for n in files)
 
 
 def test_common_shape_is_exact_and_compiles_once(finger_rom):
