@@ -8,6 +8,7 @@
     fem-jax emulate             the board's firmware on a pseudo-terminal (experiments.lab.board)
     fem-jax make-datasets       the synthetic lab's recordings (experiments.make_datasets)
     fem-jax solve-devices       devices under their nominal loads (experiments.solve_devices)
+    fem-jax ship-reduced        write a device's reduced chain into meshes/reduced/ (experiments.ship_reduced)
     fem-jax bench fem|estimate|live   the benchmarks (bench live --soak MINUTES: the soak run)
 
 `fem-jax SUBCOMMAND --help` shows a subcommand's options. The modules run as well with
@@ -28,6 +29,7 @@ COMMANDS = {
     "make-datasets": "experiments.make_datasets",
     "solve-devices": "experiments.solve_devices",
     "seed-spread": "experiments.seed_spread",
+    "ship-reduced": "experiments.ship_reduced",
 }
 BENCHES = {"fem": "experiments.bench_fem", "estimate": "experiments.bench_estimate", "live": "experiments.bench_live"}
 
