@@ -222,7 +222,8 @@ def chain_problems(est: Estimator, mp: ModelParams):
     return params, spec, opts, points
 
 
-def reduced_chain(est: Estimator, mp: ModelParams, progress: bool = False, cache=None) -> ReducedChain:
+def reduced_chain(est: Estimator, mp: ModelParams, progress: bool = False, cache=None,
+                  use_shipped: bool = True) -> ReducedChain:
     """Train the device's reduced chain at the material mp (it serves other E and scale too: the
     body's energy is linear in E, the scale multiplies stiffness and pressure, and the batched
     estimator moves its predictors with them; the constraint layer's penalty is the inexact
@@ -234,15 +235,17 @@ def reduced_chain(est: Estimator, mp: ModelParams, progress: bool = False, cache
     miss the force budget (1.8 % of 5 N on the bellows finger), or many more modes at 1e-4.
     cache: a directory where each problem is kept under the fingerprint of what it was trained
     from (`fem_jax.reduced.cached_reduced`, which looks in the shipped models of meshes/reduced/
-    first; None: nothing saved). Several problems are padded to
-    one shape (`fem_jax.reduced.common_shape`, exact)."""
+    first unless use_shipped is False, as a benchmark of the training wants; None: nothing
+    saved). train_s [s]: the time to train or read them. Several problems are padded to one
+    shape (`fem_jax.reduced.common_shape`, exact)."""
     import time
     from fem_jax import reduced as rd
 
     t = time.perf_counter()
     params, spec, opts, points = chain_problems(est, mp)
+    shipped = rd.SHIPPED_REDUCED_DIR if use_shipped else None
     rms = [rd.cached_reduced(cache, key, model, spec, params, opts,
-                             lambda: rd.build_reduced(model, spec, params, **opts, progress=progress))
+                             lambda: rd.build_reduced(model, spec, params, **opts, progress=progress), shipped)
            for model, key in points.values()]
     # one shape for all points: every batched function compiles once, not once per point
     rms = rd.common_shape(rms, params) if len(rms) > 1 else rms

@@ -411,7 +411,11 @@ def contact_force(lay: Layout, phi, pad_x, F) -> jax.Array:
     d = lay.get(phi, "contact_location")
     if not d.size:
         return F
-    ratio = pad_x / (pad_x + d[0])
+    # a frame without contact (NaN) has no lever arm to correct: ratio 1 (kept finite in both
+    # branches of the where, so that its derivative is too)
+    free = jnp.isnan(pad_x)
+    x = jnp.where(free, 1.0, pad_x)
+    ratio = jnp.where(free, 1.0, x / (x + d[0]))
     return F * (ratio if F.ndim == 1 else ratio[:, None])
 
 

@@ -328,7 +328,8 @@ def bench_chain_box(device: str, samples: int, cache: Path | None = None) -> lis
 
     est = ch.make_estimator(device)
     mp = ch.model_params(est.device.material.E)
-    red = ch.reduced_chain(est, mp, progress=True, cache=cache)
+    # not the shipped chain: train_s is then the training's (or the read of --chain-cache)
+    red = ch.reduced_chain(est, mp, progress=True, cache=cache, use_shipped=False)
     params = canonical_params(ch.fem_params(est, mp))
     rows = []
     for x, (rm, spec) in red.problems.items():

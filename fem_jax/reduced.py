@@ -549,6 +549,8 @@ def error_over_box(rm: ReducedModel, spec: est.InverseSpec, params: Params, n: i
 
 # ---------------------------------------------------------------- on disk, under a fingerprint
 
+# part of every fingerprint: bump it when `build_reduced`'s algorithm or defaults change, so that
+# cached and shipped models (meshes/reduced/) are retrained, not used
 REDUCED_FORMAT = "fem_jax.reduced/1"
 # the ReducedModel's own arrays (`full` is rebuilt from the device; eff_V is a dict)
 _ARRAYS = ("V", "gp_B", "gp_w", "vol_1", "vol_2", "vol_3", "bar_x0", "bar_V", "pad_r", "grav_r",

@@ -486,6 +486,12 @@ def test_contact_offset_keeps_the_base_moment():
     np.testing.assert_allclose(out * (np.asarray(x) + 0.002), np.asarray(F * x), rtol=1e-12)
     assert out[0] / out[2] == pytest.approx((0.08 + 0.002) / 0.08 * 0.02 / (0.02 + 0.002))   # larger near the base
     np.testing.assert_array_equal(np.asarray(dg.contact_force(lay, jnp.zeros(lay.size), x, F)), np.asarray(F))
+    # a frame without contact (NaN: a session without an arm) keeps its force, with a finite derivative
+    free = x.at[1].set(jnp.nan)
+    for p in (phi, jnp.zeros(lay.size)):
+        out = np.asarray(dg.contact_force(lay, p, free, F))
+        assert out[1] == 2.0 and np.all(np.isfinite(out))
+        assert np.all(np.isfinite(np.asarray(jax.jacfwd(lambda q: dg.contact_force(lay, q, free, F))(p))))
     t = jnp.arange(4) * 0.1
     cols = np.asarray(dg.force_model(lay, phi, t, x, jnp.stack([F, 2 * F], 1)))
     np.testing.assert_allclose(cols[:, 1], 2 * np.asarray(dg.force_model(lay, phi, t, x, F)), rtol=1e-12)

@@ -180,6 +180,7 @@ def test_the_shipped_reduced_chains_are_current(tmp_path, monkeypatch):
     stale.write_bytes(b"stale")
     other.write_bytes(b"other")
     monkeypatch.setattr(rd, "SHIPPED_REDUCED_DIR", folder)
+    monkeypatch.setattr(rd, "build_reduced", lambda *a, **k: pytest.fail("a shipped problem was retrained"))
     assert sr.ship(device, est) == sorted(files)
     assert not stale.exists() and other.exists() and all((folder / n).exists() for n in files)
 
