@@ -286,8 +286,8 @@ def session(data: idf.RigData, name: str, stride: int = 1) -> Session:
     a = lambda v: jnp.asarray(np.asarray(v, float))
     empty = jnp.zeros(0)
     # a session without an arm (pad -1: the sweeps, the hand pushes' training session) has no
-    # contact point: NaN (`calibration.chain.contact_groups`); the strip's pads are not used
-    pad_x = np.where(f.pad >= 0, np.array(f.pads + (np.nan,))[f.pad], np.nan)
+    # contact point: pad -1 indexes the NaN appended (`calibration.chain.contact_groups`)
+    pad_x = np.array(f.pads + (np.nan,))[f.pad]
     return Session(a(f.t), np.asarray(data.valid[name])[::stride], a(st["sensor"]["t"]), a(rec.resistance_ohm), a(f.markers),
                    a(st["pressure"]["t"]) if "pressure" in st else empty,
                    a(st["pressure"]["pressure_pa"]) if "pressure" in st else empty,

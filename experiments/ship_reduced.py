@@ -39,7 +39,8 @@ def ship(device: str, est=None) -> list:
     est = est or ch.make_estimator(device)
     d = rd.SHIPPED_REDUCED_DIR
     d.mkdir(parents=True, exist_ok=True)
-    ch.reduced_chain(est, ch.model_params(est.device.material.E), progress=True, cache=d)
+    # the cache is the shipped folder itself: looked in once
+    ch.reduced_chain(est, ch.model_params(est.device.material.E), progress=True, cache=d, use_shipped=False)
     keep = shipped_files(device, est)
     stems = {name.rsplit("_", 1)[0] for name in keep}
     for f in d.glob("*.npz"):
