@@ -54,8 +54,9 @@ from .reduced import (ReducedModel, actuation_rhs, effector_displacements, load_
 
 # frames vmapped together. On this project's 2-core CPU vmapping frames does not pay: a
 # frame's work is the reduced tangent's arithmetic and memory traffic, and a chunk's loop runs
-# until its slowest frame stops (measured, README): strip 1,500 frames/s at 1 a chunk, 1,100 at
-# 8-128; finger 245 at 1, 40 at 16. On an accelerator raise it
+# until its slowest frame stops. At 1 a chunk the frame function is mapped itself, not a vmap
+# of one frame (whose batched while loops, selects and batched LAPACK calls halved the strip's
+# rate). On an accelerator raise it
 DEFAULT_CHUNK = 1
 # XLA's CPU runtime (jax 0.10.2) deadlocks in the reverse pass of `implicit_batch` at 128
 # frames a chunk (100 works): the implicit pass never vmaps more than this
@@ -152,8 +153,8 @@ def predict(table: SnapshotTable, spec: est.InverseSpec, target, known_values):
 
 def solve_box_qp_pdas(P, q, lb, ub, iters: int | None = None):
     """min 1/2 x^T P x + q^T x s.t. lb <= x <= ub (P symmetric positive definite; lb = ub
-    pins a component) by a primal-dual active-set method with a fixed number of iterations
-    (default n + 2): a free component that violates a bound becomes active, an active one whose
+    pins a component) by a primal-dual active-set method with at most `iters` iterations
+    (default n + 2; it stops when the active set repeats): a free component that violates a bound becomes active, an active one whose
     multiplier has the wrong sign becomes free, and each iteration solves the stationarity on
     the free set. One n x n solve an iteration instead of the 3^n of
     `inverse.solve_box_qp_jax`'s enumeration (which vmap runs whatever its fast path finds).
@@ -172,15 +173,18 @@ def solve_box_qp_pdas(P, q, lb, ub, iters: int | None = None):
         x = jnp.linalg.solve(M, jnp.where(free, -(q + P @ fixed), fixed))
         return x, P @ x + q, free
 
-    def body(_, c):
-        at_lo, at_hi = c
+    def body(c):
+        at_lo, at_hi, _, k = c
         x, g, free = solve(at_lo, at_hi)
         new_lo = (free & (x < lb)) | (at_lo & (g >= 0))
         new_hi = (free & (x > ub)) | (at_hi & (g <= 0))
-        return new_lo & ~pinned, new_hi & ~pinned & ~new_lo
+        new_lo, new_hi = new_lo & ~pinned, new_hi & ~pinned & ~new_lo
+        return new_lo, new_hi, jnp.any(new_lo != at_lo) | jnp.any(new_hi != at_hi), k + 1
 
+    # an unchanged active set is the iteration's fixed point: stopping there gives what the
+    # remaining iterations would (most frames stop after one or two of the n + 2)
     none = jnp.zeros(n, bool)
-    at_lo, at_hi = jax.lax.fori_loop(0, iters, body, (none, none))
+    at_lo, at_hi, _, _ = jax.lax.while_loop(lambda c: c[2] & (c[3] < iters), body, (none, none, True, 0))
     x, g, free = solve(at_lo, at_hi)
     gtol = 1e-9 * scale
     ok = (jnp.all(x >= lb - btol) & jnp.all(x <= ub + btol) & jnp.all(jnp.where(at_lo, g >= -gtol, True))
@@ -197,7 +201,11 @@ def equilibrium_steps(rm: ReducedModel, params: Params, q, tol, max_steps: int, 
     the slender strip far from equilibrium (its tangent turns with the rotation); on the
     finger, whose tangent costs ~1 ms at 28 modes and 368 points, they can save time.
     Under vmap the loop runs until the chunk's last frame stops (the others' state is kept).
-    Returns (q, ||r(q)||, the last factorised tangent (LU, piv): at q itself for "newton")."""
+    No tangent is factored after the step that reaches tol (unless vmapped, `lax.cond` runs
+    one branch): a Gauss-Newton iteration that one step re-equilibrates costs one tangent, not
+    two. Returns (q, ||r(q)||, the factorised tangent (LU, piv) the last step was taken on: at q
+    itself when no step was needed, else O(|last step|) away -- for "newton" the one at the
+    point the last step started from)."""
     if tangent not in ("newton", "chord"):
         raise ValueError(f"unknown tangent update {tangent!r}; 'newton' or 'chord'")
     energy = lambda z: reduced_energy(rm, z, params)
@@ -210,8 +218,8 @@ def equilibrium_steps(rm: ReducedModel, params: Params, q, tol, max_steps: int, 
         rnn = jnp.linalg.norm(rr)
         better = jnp.isfinite(rnn) & jnp.isfinite(enn) & ((rnn < rn) | (enn < en))  # False for NaN
         q, r, rn, en = (jnp.where(better, a, b) for a, b in ((qn, q), (rr, r), (rnn, rn), (enn, en)))
-        if tangent == "newton":
-            lu = factor(q)
+        if tangent == "newton":  # a rejected step leaves q, and its tangent, as they were
+            lu = jax.lax.cond(better & (rn > tol), lambda: factor(q), lambda: lu)
         return q, r, rn, en, jnp.where(better, 1.0, 0.5 * alpha), lu, k + 1
 
     r = reduced_residual(rm, q, params)
@@ -240,9 +248,10 @@ def gn_step(rm, spec, params, S, target, lb, ub, tol, load_floor, s: FrameState)
     eq_tol = _equilibrium_tol(rm, spec, p, load_floor)
     q, rn, lu = equilibrium_steps(rm, p, s.q, eq_tol, *spec.batch_steps)
     eq_ok = rn <= eq_tol
-    # W on the last factorised tangent (at q itself for Newton steps; for chord steps off by
-    # O(|q - prediction|), which vanishes at the fixed point, so the converged point is the
-    # exact one: its last correction is below tolerance)
+    # W on the last factorised tangent (the one the last step started on: off by
+    # O(|q - prediction|), the second-order error of the last prediction, which vanishes at the
+    # fixed point, so the converged point is the exact one: its last correction is below
+    # tolerance; at q itself when the prediction needed no step)
     Xq = -lu_solve(lu, actuation_rhs(rm, spec, p, q))
     read = lambda z: reduced_readout(rm, spec, z)
     e = read(q) - target
@@ -310,10 +319,12 @@ def _chunked(fn, chunk: int, *arrays, remat: bool = False):
     n = -(-per_dev // chunk)
     pad = n_dev * n * chunk - T
     xs = [jnp.concatenate([a, jnp.repeat(a[:1], pad, axis=0)]) for a in arrays]
-    body = lambda c: jax.vmap(fn)(*c)
+    body = (lambda c: fn(*c)) if chunk == 1 else (lambda c: jax.vmap(fn)(*c))
     body = jax.checkpoint(body) if remat else body
 
     def local(*a):  # one device's frames (per_dev padded to n chunks)
+        if chunk == 1:
+            return jax.lax.map(body, a)
         out = jax.lax.map(body, tuple(x.reshape((n, chunk) + x.shape[1:]) for x in a))
         return jax.tree_util.tree_map(lambda y: y.reshape((n * chunk,) + y.shape[2:]), out)
 

@@ -189,7 +189,9 @@ def reduced_residual(rm: ReducedModel, q: jax.Array, params: Params) -> jax.Arra
     F = _gp_F(rm.gp_B, q)
     P = sum(c * jax.vmap(first_piola, in_axes=(None, 0, None, None))(law, F, params.E, params.nu)
             for law, c in body_laws(rm.full.static.material, params))
-    body = rm.gp_B.reshape(-1, q.shape[0]).T @ (rm.gp_w[:, None, None] * P).reshape(-1)
+    # a row vector times B, not B^T times a column: XLA's CPU gemv on a transposed argument cost
+    # ~5x (the batched estimator's residuals: 31 against 7 us on the strip)
+    body = (rm.gp_w[:, None, None] * P).reshape(-1) @ rm.gp_B.reshape(-1, q.shape[0])
     return params.scale * body + jax.grad(load_energy, argnums=1)(rm, q, params) + rm.inert * q
 
 

@@ -216,3 +216,33 @@ def test_batch_sharded_over_two_devices_gives_the_same_results(strip_case, tmp_p
     assert np.allclose(two["lam"], np.asarray(one.lam), rtol=1e-12, atol=1e-15)
     assert np.allclose(two["markers"], np.asarray(one.markers), rtol=1e-12, atol=1e-15)
     assert np.allclose(two["gE"], float(g[0]), rtol=1e-10) and np.allclose(two["gT"], np.asarray(g[1]), rtol=1e-10, atol=1e-12)
+
+
+def test_box_qp_active_set_is_the_enumerated_minimiser():
+    """The batched estimator's QP (primal-dual active set, stopping when its active set
+    repeats) against the exact enumeration of every face, on random convex box QPs with
+    bounds active, inactive and pinned."""
+    rng = np.random.default_rng(3)
+    for _ in range(40):
+        n = int(rng.integers(1, 6))
+        A = rng.normal(size=(n, n))
+        P = A @ A.T + 0.1 * np.eye(n)
+        q = rng.normal(size=n) * 3.0
+        lb = -rng.uniform(0.1, 1.0, n)
+        ub = rng.uniform(0.1, 1.0, n)
+        pin = rng.uniform(size=n) < 0.2
+        ub[pin] = lb[pin]
+        x, ok = bt.solve_box_qp_pdas(jnp.asarray(P), jnp.asarray(q), jnp.asarray(lb), jnp.asarray(ub))
+        x_ref, ok_ref = inv.solve_box_qp_jax(jnp.asarray(P), jnp.asarray(q), jnp.asarray(lb), jnp.asarray(ub))
+        assert bool(ok) and bool(ok_ref)
+        assert np.allclose(np.asarray(x), np.asarray(x_ref), atol=1e-9)
+
+
+def test_batch_mapped_frames_equal_vmapped_chunks(strip_case):
+    """One frame a chunk maps the frame function itself; several vmap it: the same estimates."""
+    strip, p, spec, rm, targets, _ = strip_case
+    one = bt.estimate_batch(rm, spec, p, targets[:7], chunk=1)
+    three = bt.estimate_batch(rm, spec, p, targets[:7], chunk=3)  # the last chunk padded
+    assert np.array_equal(np.asarray(one.status), np.asarray(three.status))
+    assert np.allclose(np.asarray(one.lam), np.asarray(three.lam), rtol=1e-10, atol=1e-14)
+    assert np.allclose(np.asarray(one.markers), np.asarray(three.markers), rtol=1e-10, atol=1e-14)
