@@ -457,14 +457,16 @@ def implicit_batch(rm: ReducedModel, spec: est.InverseSpec, params: Params, targ
     """(lam (T, n_act) [Pa, N], markers (T, k, 3) [m]) of a batch's converged estimates
     `result` (from `estimate_batch` at the same inputs), differentiable in params (E, scale,
     ...), targets (T, m) and known_values (T, n_known) by `implicit_frame`. Frames whose status
-    is not CONVERGED give NaN (mask them out of a loss with jnp.where on result.status). The
-    chunks are rematerialised in the reverse pass, so its memory is one chunk's."""
+    is not CONVERGED give NaN (mask them out of a loss with jnp.where on result.status).
+    Vmapped chunks (chunk > 1) are rematerialised in the reverse pass, so its memory is one
+    chunk's; one frame a chunk keeps every frame's intermediates instead (recomputing them cost
+    the strip's gradient 1.5x; README gives the peak memory)."""
     T = targets.shape[0]
     known_values = jnp.asarray(known_values).reshape(T, -1)
     q_star = result.u @ rm.V  # V orthonormal: u = V q
     ok = result.status == est.CONVERGED
     frame = lambda t, kv, q, lam, o: implicit_frame(rm, spec, params, t, kv, q, lam, o)
-    return _chunked(frame, min(chunk, MAX_IMPLICIT_CHUNK), targets, known_values, q_star, result.lam, ok, remat=True)
+    return _chunked(frame, min(chunk, MAX_IMPLICIT_CHUNK), targets, known_values, q_star, result.lam, ok, remat=chunk > 1)
 
 
 def differentiable_estimate_batch(rm: ReducedModel, spec: est.InverseSpec, params: Params, targets, known_values,
