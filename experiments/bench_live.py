@@ -3,7 +3,9 @@
     python -m experiments.bench_live [--devices strip finger] [--speeds 1 10] [--seconds 30]
     python -m experiments.bench_live --soak 10 [--devices strip] [--faults-every 3]
 
-Each row plays a device's bundled test session (`datasets/<device>_realistic/test`, looped) out of
+--devices names rigs (strip, finger); each rig's device is the one its bundled recordings were
+made of (their meta's "device": the finger rig's is the bellows finger, `finger_bellows`).
+Each row plays a rig's bundled test session (`datasets/<rig>_realistic/test`, looped) out of
 the firmware emulator (`experiments.lab.board`) on a pseudo-terminal at `speed` x real time, read
 by the board reader over pyserial, while the camera thread tracks the device's rendered clip
 (`datasets/<device>_clip`, looped at 30 Hz, lossless PNG frames) and a journal records every
@@ -54,12 +56,12 @@ def rss_mb() -> float:
 
 def row(device: str, speed: float, seconds: float, faults_every: float = 0.0, results=Path("results"),
         data=Path("datasets")) -> dict:
-    dev = dv.load(device)
+    rec = ds.load_recording(data / f"{device}_realistic" / "test")
+    dev = dv.load(rec.meta["device"])  # the rig's device, as the main job calibrated it
     cal = results / f"calibration_{device}.npz"
     if not cal.exists():
         raise SystemExit(f"{cal}: missing; run the main job first (python -m experiments.joint_identification)")
     reg, mp, _ = idf.load_calibration(cal, dev)
-    rec = ds.load_recording(data / f"{device}_realistic" / "test")
     schedule = lv.Schedule(contacts=rec.meta["contacts"]) if dev.contact == "one" else None
     lm = lv.live_model(dev, reg, mp, rec.board, schedule.points() if schedule else (), results / "cache")
     fe = lv.FrameEstimator(lm)
@@ -84,7 +86,7 @@ def row(device: str, speed: float, seconds: float, faults_every: float = 0.0, re
         journal.close()
         mem1 = rss_mb()
     fr = summary["frames"]
-    out = {"device": device, "speed": speed, "seconds": seconds, "latency_ms": fr["latency_ms"],
+    out = {"device": device, "device_id": dev.id, "speed": speed, "seconds": seconds, "latency_ms": fr["latency_ms"],
            "cold_fraction": fr["cold_fraction"], "frames": fr["frames"], "skipped": fr["skipped"], "status": fr["status"],
            "lines_sent": emu.sent, "lines_received": reader.stats.per_stream,
            "journalled": summary["journal"], "camera": summary["camera"], "board_overflow": emu.overflow,

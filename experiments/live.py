@@ -1,9 +1,9 @@
 """The live estimate loop: sensor board (+ pressure) -> regressor -> reduced estimator -> shape and force.
 
-    python -m experiments.live --port /dev/ttyACM0 --device finger --calibration results/calibration_finger.npz \\
+    python -m experiments.live --port /dev/ttyACM0 --device finger_bellows --calibration results/calibration_finger.npz \\
         --board board.json --pad 42.5 --out live/frames.jsonl [--camera 0 --camera-calibration camera.json]
 
-The calibration is the one the main job writes (`results/calibration_<device>.npz`) or a
+The calibration is the one the main job writes (`results/calibration_<rig>.npz`, rig strip or finger) or a
 diagnosis' `calibration.npz`. The contact point is the user's to give (a device with one contact
 a frame): `--pad X_MM`, a known pad as the paper's arm pushes, or `--schedule FILE.json`, a list
 of {"t_start", "t_end", "pad_x_m"} on the stream's clock (seconds since its first line; an arm
