@@ -8,9 +8,9 @@ made of (their meta's "device": the finger rig's is the bellows finger, `finger_
 Each row plays a rig's bundled test session (`datasets/<rig>_realistic/test`, looped) out of
 the firmware emulator (`experiments.lab.board`) on a pseudo-terminal at `speed` x real time, read
 by the board reader over pyserial, while the camera thread tracks the device's rendered clip
-(`datasets/<device>_clip`, looped at 30 Hz, lossless PNG frames) and a journal records every
+(`datasets/<rig>_clip`, looped at 30 Hz, lossless PNG frames) and a journal records every
 sample; the live loop estimates frame by frame with the main job's calibration
-(`results/calibration_<device>.npz`; run the main job first) on the deployment reduced model
+(`results/calibration_<rig>.npz`; run the main job first) on the deployment reduced model
 (trained once, cached in results/cache). The finger's contact point follows the session's own
 arm schedule (its meta "contacts"). Prints one JSON object per row: latency median / p99 / max
 [ms] from a line's arrival to its estimate, the fraction of cold starts, lines skipped (the
@@ -54,11 +54,11 @@ def rss_mb() -> float:
     return float("nan")
 
 
-def row(device: str, speed: float, seconds: float, faults_every: float = 0.0, results=Path("results"),
+def row(rig: str, speed: float, seconds: float, faults_every: float = 0.0, results=Path("results"),
         data=Path("datasets")) -> dict:
-    rec = ds.load_recording(data / f"{device}_realistic" / "test")
+    rec = ds.load_recording(data / f"{rig}_realistic" / "test")
     dev = dv.load(rec.meta["device"])  # the rig's device, as the main job calibrated it
-    cal = results / f"calibration_{device}.npz"
+    cal = results / f"calibration_{rig}.npz"
     if not cal.exists():
         raise SystemExit(f"{cal}: missing; run the main job first (python -m experiments.joint_identification)")
     reg, mp, _ = idf.load_calibration(cal, dev)
@@ -66,8 +66,8 @@ def row(device: str, speed: float, seconds: float, faults_every: float = 0.0, re
     lm = lv.live_model(dev, reg, mp, rec.board, schedule.points() if schedule else (), results / "cache")
     fe = lv.FrameEstimator(lm)
     fe.warm_up()
-    camera_json = json.loads((data / f"{device}_realistic" / "camera.json").read_text())
-    camera = (str(data / f"{device}_clip" / "frame_%02d.png"), tr.CameraCalibration.from_dict(camera_json),
+    camera_json = json.loads((data / f"{rig}_realistic" / "camera.json").read_text())
+    camera = (str(data / f"{rig}_clip" / "frame_%02d.png"), tr.CameraCalibration.from_dict(camera_json),
               len(dev.point_sets["markers"]), 30.0)
     faults = periodic_faults(seconds * speed, faults_every) if faults_every else ()
     with tempfile.TemporaryDirectory() as tmp:
@@ -86,7 +86,7 @@ def row(device: str, speed: float, seconds: float, faults_every: float = 0.0, re
         journal.close()
         mem1 = rss_mb()
     fr = summary["frames"]
-    out = {"device": device, "device_id": dev.id, "speed": speed, "seconds": seconds, "latency_ms": fr["latency_ms"],
+    out = {"device": rig, "device_id": dev.id, "speed": speed, "seconds": seconds, "latency_ms": fr["latency_ms"],
            "cold_fraction": fr["cold_fraction"], "frames": fr["frames"], "skipped": fr["skipped"], "status": fr["status"],
            "lines_sent": emu.sent, "lines_received": reader.stats.per_stream,
            "journalled": summary["journal"], "camera": summary["camera"], "board_overflow": emu.overflow,

@@ -154,9 +154,9 @@ def predict(table: SnapshotTable, spec: est.InverseSpec, target, known_values):
 def solve_box_qp_pdas(P, q, lb, ub, iters: int | None = None):
     """min 1/2 x^T P x + q^T x s.t. lb <= x <= ub (P symmetric positive definite; lb = ub
     pins a component) by a primal-dual active-set method with at most `iters` iterations
-    (default n + 2; it stops when the active set repeats): a free component that violates a bound becomes active, an active one whose
-    multiplier has the wrong sign becomes free, and each iteration solves the stationarity on
-    the free set. One n x n solve an iteration instead of the 3^n of
+    (default n + 2; it stops when the active set repeats): a free component that violates a
+    bound becomes active, an active one whose multiplier has the wrong sign becomes free, and
+    each iteration solves the stationarity on the free set. One n x n solve an iteration instead of the 3^n of
     `inverse.solve_box_qp_jax`'s enumeration (which vmap runs whatever its fast path finds).
     Returns (x, ok): ok when x satisfies the KKT conditions, so that it is the minimiser."""
     n = q.shape[0]
@@ -309,8 +309,9 @@ def _chunked(fn, chunk: int, *arrays, remat: bool = False):
     """fn over the frames of arrays (T, ...): vmapped over chunks of `chunk` frames by lax.map
     (the last chunk padded with copies of the first frame), and, when JAX sees several
     devices, the frames sharded over them (`jax.shard_map` over a one-axis mesh "frames"; each
-    device maps its own chunks). Outputs (T, ...). remat: recompute each chunk in the reverse
-    pass instead of storing its intermediates (memory: one chunk's)."""
+    device maps its own chunks). Outputs (T, ...). remat: recompute each vmapped chunk in the
+    reverse pass instead of storing its intermediates (memory: one chunk's); at one frame a
+    chunk they are kept (recomputing them cost the strip's gradient 1.5x)."""
     T = arrays[0].shape[0]
     devices = jax.devices()
     n_dev = len(devices) if T >= len(devices) else 1
@@ -319,13 +320,13 @@ def _chunked(fn, chunk: int, *arrays, remat: bool = False):
     n = -(-per_dev // chunk)
     pad = n_dev * n * chunk - T
     xs = [jnp.concatenate([a, jnp.repeat(a[:1], pad, axis=0)]) for a in arrays]
-    body = (lambda c: fn(*c)) if chunk == 1 else (lambda c: jax.vmap(fn)(*c))
-    body = jax.checkpoint(body) if remat else body
+    vmapped = lambda c: jax.vmap(fn)(*c)
+    vmapped = jax.checkpoint(vmapped) if remat else vmapped
 
     def local(*a):  # one device's frames (per_dev padded to n chunks)
-        if chunk == 1:
-            return jax.lax.map(body, a)
-        out = jax.lax.map(body, tuple(x.reshape((n, chunk) + x.shape[1:]) for x in a))
+        if chunk == 1:  # the frame function itself mapped (DEFAULT_CHUNK)
+            return jax.lax.map(lambda c: fn(*c), a)
+        out = jax.lax.map(vmapped, tuple(x.reshape((n, chunk) + x.shape[1:]) for x in a))
         return jax.tree_util.tree_map(lambda y: y.reshape((n * chunk,) + y.shape[2:]), out)
 
     if n_dev > 1:
@@ -459,14 +460,14 @@ def implicit_batch(rm: ReducedModel, spec: est.InverseSpec, params: Params, targ
     ...), targets (T, m) and known_values (T, n_known) by `implicit_frame`. Frames whose status
     is not CONVERGED give NaN (mask them out of a loss with jnp.where on result.status).
     Vmapped chunks (chunk > 1) are rematerialised in the reverse pass, so its memory is one
-    chunk's; one frame a chunk keeps every frame's intermediates instead (recomputing them cost
-    the strip's gradient 1.5x; README gives the peak memory)."""
+    chunk's; one frame a chunk keeps every frame's intermediates instead (`_chunked`; README
+    gives the peak memory)."""
     T = targets.shape[0]
     known_values = jnp.asarray(known_values).reshape(T, -1)
     q_star = result.u @ rm.V  # V orthonormal: u = V q
     ok = result.status == est.CONVERGED
     frame = lambda t, kv, q, lam, o: implicit_frame(rm, spec, params, t, kv, q, lam, o)
-    return _chunked(frame, min(chunk, MAX_IMPLICIT_CHUNK), targets, known_values, q_star, result.lam, ok, remat=chunk > 1)
+    return _chunked(frame, min(chunk, MAX_IMPLICIT_CHUNK), targets, known_values, q_star, result.lam, ok, remat=True)
 
 
 def differentiable_estimate_batch(rm: ReducedModel, spec: est.InverseSpec, params: Params, targets, known_values,
